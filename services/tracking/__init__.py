@@ -1,0 +1,1 @@
+"""Tracking: localization, filters, track lifecycle and the tracking pipeline."""

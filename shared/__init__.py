@@ -1,0 +1,1 @@
+"""Parkwise wire contracts and the site model shared by every service."""

@@ -1,0 +1,210 @@
+"""Wire contracts: the one definition of every message on the bus.
+
+Field messages (``RssiReport``, ``OccupancyReport``) are external interfaces that
+base-station and sensor firmware is written against; their field names never change
+within a schema version ``v``. Every model is frozen and refuses unknown fields.
+
+Times are UTC epoch milliseconds (``ts_ms``); units are in the field names.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal, TypeVar
+
+import orjson
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "ContractError",
+    "GroundTruth",
+    "OccupancyReport",
+    "RssiReading",
+    "RssiReport",
+    "TrackEstimate",
+    "TrackStatus",
+    "decode",
+    "encode",
+]
+
+SCHEMA_VERSION = 1
+M = TypeVar("M", bound=BaseModel)
+
+Identifier = Annotated[
+    str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.:-]*$")
+]
+EpochMs = Annotated[int, Field(ge=0, lt=2**53)]
+Seq = Annotated[int, Field(ge=0, lt=2**63)]
+
+
+class ContractError(ValueError):
+    """A payload does not match its wire contract; ``reason`` is machine-readable."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+class _Contract(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=False, allow_inf_nan=False)
+
+
+class RssiReading(_Contract):
+    """The signal strength one base station received from one spot sensor."""
+
+    sensor: Identifier
+    rssi_dbm: float = Field(description="Received signal strength, dBm")
+
+
+class RssiReport(_Contract):
+    """What a vehicle's base station heard in one listening window."""
+
+    v: Literal[1] = 1
+    station: Identifier
+    vehicle: Identifier
+    seq: Seq
+    ts_ms: EpochMs
+    readings: tuple[RssiReading, ...] = Field(max_length=4096)
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "v": 1,
+                    "station": "obu-17",
+                    "vehicle": "car-17",
+                    "seq": 42,
+                    "ts_ms": 1765533600123,
+                    "readings": [{"sensor": "S01", "rssi_dbm": -67.5}],
+                }
+            ]
+        }
+    )
+
+
+class OccupancyReport(_Contract):
+    """A spot sensor's occupancy state and battery voltage."""
+
+    v: Literal[1] = 1
+    sensor: Identifier
+    seq: Seq
+    ts_ms: EpochMs
+    occupied: bool
+    battery_v: float | None = Field(default=None, ge=0.0, le=10.0)
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "v": 1,
+                    "sensor": "S01",
+                    "seq": 7,
+                    "ts_ms": 1765533600123,
+                    "occupied": True,
+                    "battery_v": 3.02,
+                }
+            ]
+        }
+    )
+
+
+TrackStatus = Literal["tentative", "confirmed", "coasting"]
+
+
+class TrackEstimate(_Contract):
+    """A vehicle's estimated state after one processed report (or one coasting step).
+
+    ``x_m`` is east and ``y_m`` north of the site origin in its local tangent plane;
+    ``ts_ms`` is the time of the report the estimate answers.
+    """
+
+    v: Literal[1] = 1
+    vehicle: Identifier
+    ts_ms: EpochMs
+    lat: float = Field(ge=-90.0, le=90.0)
+    lon: float = Field(ge=-180.0, le=180.0)
+    x_m: float
+    y_m: float
+    vx_mps: float
+    vy_mps: float
+    cov_xy_m2: tuple[tuple[float, float], tuple[float, float]]
+    model_probs: dict[str, float]
+    status: TrackStatus
+    road: Identifier | None = None
+    along_m: float | None = Field(default=None, description="Distance along `road`, m")
+    speed_mps: float = Field(ge=0.0)
+    heading_deg: float = Field(ge=0.0, lt=360.0, description="Clockwise from north")
+    fix_method: str = Field(default="", max_length=32)
+
+    @field_validator("cov_xy_m2")
+    @classmethod
+    def _finite_cov(
+        cls, value: tuple[tuple[float, float], tuple[float, float]]
+    ) -> tuple[tuple[float, float], tuple[float, float]]:
+        if not all(math.isfinite(c) for row in value for c in row):
+            raise ValueError("covariance must be finite")
+        return value
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "v": 1,
+                    "vehicle": "car-17",
+                    "ts_ms": 1765533600123,
+                    "lat": 41.5012,
+                    "lon": 2.1105,
+                    "x_m": 31.2,
+                    "y_m": 27.4,
+                    "vx_mps": 2.1,
+                    "vy_mps": 1.8,
+                    "cov_xy_m2": [[1.2, 0.3], [0.3, 1.1]],
+                    "model_probs": {"cv": 0.93, "ct": 0.07},
+                    "status": "confirmed",
+                    "road": "R1",
+                    "along_m": 41.3,
+                    "speed_mps": 2.77,
+                    "heading_deg": 49.4,
+                    "fix_method": "ml",
+                }
+            ]
+        }
+    )
+
+
+class GroundTruth(_Contract):
+    """A simulated vehicle's true state at the time of one of its reports."""
+
+    v: Literal[1] = 1
+    vehicle: Identifier
+    ts_ms: EpochMs
+    x_m: float
+    y_m: float
+    vx_mps: float
+    vy_mps: float
+    omega_radps: float = 0.0
+    road: Identifier | None = None
+    along_m: float | None = None
+
+
+def encode(message: BaseModel) -> bytes:
+    """Serialise a contract to its JSON wire form."""
+    return orjson.dumps(message.model_dump(mode="json"))
+
+
+def decode(kind: type[M], payload: bytes | str) -> M:
+    """Parse and validate a wire payload, raising ``ContractError`` with a reason."""
+    try:
+        raw = orjson.loads(payload)
+    except orjson.JSONDecodeError as exc:
+        raise ContractError("malformed_json", str(exc)) from exc
+    if not isinstance(raw, dict):
+        raise ContractError("not_an_object", f"expected a JSON object, got {type(raw).__name__}")
+    try:
+        return kind.model_validate(raw)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "<root>"
+        raise ContractError("schema", f"{where}: {first['msg']}") from exc
