@@ -1,0 +1,177 @@
+"""The ``parkwise`` command line: every Parkwise command in one place."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import orjson
+import typer
+from rich.console import Console
+
+from shared.site import Site, SiteError, load_site
+
+app = typer.Typer(help="Parkwise: smart-parking platform.", no_args_is_help=True,
+                  pretty_exceptions_enable=False)
+bench_app = typer.Typer(help="Benchmarks: each prints a table and, last, one JSON line.",
+                        no_args_is_help=True)
+site_app = typer.Typer(help="Site files: generate and check.", no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
+app.add_typer(site_app, name="site")
+
+SITES_DIR = Path(__file__).resolve().parents[1] / "deploy" / "sites"
+err = Console(stderr=True)
+
+
+def resolve_site_path(site: str) -> Path:
+    """A site file path, or the id of a site shipped in ``deploy/sites``."""
+    p = Path(site)
+    if p.exists():
+        return p
+    shipped = SITES_DIR / f"{site}.geojson"
+    if shipped.exists():
+        return shipped
+    raise typer.BadParameter(f"no site file {site!r} and no shipped site of that id")
+
+
+def open_site(site: str) -> Site:
+    try:
+        return load_site(resolve_site_path(site))
+    except SiteError as exc:
+        err.print(f"[red]invalid site:[/] {exc}")
+        raise typer.Exit(2) from exc
+
+
+def emit_json_line(payload: dict[str, object]) -> None:
+    """The last line of every benchmark: one JSON object on stdout."""
+    sys.stdout.write(orjson.dumps(payload).decode() + "\n")
+    sys.stdout.flush()
+
+
+SiteArg = Annotated[str, typer.Argument(help="Site file or shipped site id (e.g. uab-campus)")]
+
+
+@app.command()
+def simulate(
+    site: SiteArg,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Trace file to write (JSON Lines)")],
+    vehicles: Annotated[int, typer.Option(min=1, help="Number of vehicles")] = 1,
+    duration: Annotated[float, typer.Option(min=1.0, help="Duration, seconds")] = 60.0,
+    seed: Annotated[int, typer.Option(help="Random seed")] = 0,
+) -> None:
+    """Simulate vehicles on a site: RSSI reports in the wire format plus ground truth."""
+    from rich.progress import Progress
+
+    from services.simulator.trace import simulate_to_trace
+
+    path = resolve_site_path(site)
+    open_site(site)
+    with Progress(console=err, transient=True) as progress:
+        task = progress.add_task("simulating", total=duration)
+
+        def advance(t_s: float) -> None:
+            progress.update(task, completed=t_s)
+
+        summary = simulate_to_trace(path, vehicles, duration, seed, out, progress_callback=advance)
+    err.print(f"wrote {out}: " + ", ".join(f"{k} {v}" for k, v in summary.items()))
+
+
+@app.command()
+def track(
+    site: SiteArg,
+    reports: Annotated[Path, typer.Argument(help="RSSI reports, one JSON object a line (or a trace)")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Track estimates to write")],
+    positioning: Annotated[str, typer.Option(help="ml | wapm | wapm-study | multilat")] = "ml",
+    road: Annotated[str, typer.Option(help="none | project | road-ml")] = "road-ml",
+    motion: Annotated[str, typer.Option(help="raw | cv | ct | imm | kf1d")] = "kf1d",
+    strongest: Annotated[Optional[int], typer.Option(help="Use the k strongest readings")] = None,
+    batch_ms: Annotated[int, typer.Option(help="Reports within this window form a batch")] = 50,
+) -> None:
+    """Track vehicles offline: the same code the tracking service runs."""
+    from services.tracking.offline import OfflineError, track_file
+
+    s = open_site(site)
+    try:
+        summary = track_file(s, reports, out, positioning=positioning, road=road, motion=motion,
+                             strongest_k=strongest, batch_ms=batch_ms, errors=err)
+    except OfflineError as exc:
+        err.print(f"[red]error:[/] {exc}")
+        raise typer.Exit(2) from exc
+    err.print(f"wrote {out}: " + ", ".join(f"{k} {v}" for k, v in summary.items()))
+
+
+@bench_app.command("speed")
+def bench_speed(
+    steps: Annotated[int, typer.Option(help="Timed steps per size for the batched engine")] = 20,
+) -> None:
+    """Microseconds per vehicle-step: filterpy reference vs the batched engine."""
+    from services.bench import speed
+
+    console = Console()
+    result = speed.run(steps=steps, console=console)
+    emit_json_line({"bench": "speed", "us_per_step_10000": result["us_per_step_10000"],
+                    "ratio_vs_filterpy_10000": result["ratio_vs_filterpy_10000"],
+                    "max_abs_dx_m": result["max_abs_dx_m"]})
+
+
+@bench_app.command("accuracy")
+def bench_accuracy(
+    runs: Annotated[int, typer.Option(help="Monte Carlo runs per scored configuration")] = 200,
+    out: Annotated[Path, typer.Option(help="Results folder (Markdown and PNG)")] = Path("results"),
+    seed: Annotated[int, typer.Option()] = 2026,
+) -> None:
+    """Monte Carlo accuracy tables of the tracking pipelines."""
+    from services.bench import accuracy
+
+    result = accuracy.run(runs=runs, out=out, seed=seed, console=Console())
+    emit_json_line(result)
+
+
+@site_app.command("grid")
+def site_grid(
+    spots: Annotated[int, typer.Option(min=10, help="Target number of spots")],
+    out: Annotated[Path, typer.Option("--out", "-o")],
+    seed: Annotated[int, typer.Option()] = 0,
+) -> None:
+    """Generate a city-grid site with about SPOTS parking spots."""
+    from services.sites.grid import generate_grid_for_spots, write_site
+
+    doc = generate_grid_for_spots(spots, seed)
+    write_site(doc, out)
+    s = load_site(out)
+    err.print(f"wrote {out}: {len(s.sensors)} spots, {len(s.roads)} roads, "
+              f"{len(s.zones)} zones, {len(s.panels)} panels")
+
+
+@site_app.command("check")
+def site_check(site: SiteArg) -> None:
+    """Load a site file and print what it holds, or the first error in it."""
+    s = open_site(site)
+    Console().print(f"{s.id} ({s.name}): {len(s.sensors)} sensors, {len(s.roads)} roads, "
+                    f"{len(s.zones)} zones, {len(s.panels)} panels")
+
+
+@app.command()
+def demo(
+    vehicles: Annotated[int, typer.Option(min=1)] = 3,
+    duration: Annotated[float, typer.Option(min=5.0)] = 120.0,
+    workdir: Annotated[Path, typer.Option()] = Path("var/demo"),
+) -> None:
+    """Simulate the uab-campus site and track it offline, printing the accuracy achieved."""
+    from services.tracking.offline import score_tracks
+
+    workdir.mkdir(parents=True, exist_ok=True)
+    trace = workdir / "uab-campus.trace.jsonl"
+    tracks = workdir / "uab-campus.tracks.jsonl"
+    simulate("uab-campus", out=trace, vehicles=vehicles, duration=duration, seed=1)
+    track("uab-campus", trace, out=tracks)
+    Console().print(score_tracks(trace, tracks))
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,438 @@
+"""The tracker: RSSI reports in, track estimates out, one track per vehicle.
+
+Composed from parts, each chosen by ``TrackerConfig``:
+
+1. positioning of each report (``ml``: maximum likelihood in the RSSI domain, ``wapm``:
+   Weighted Average Power Method with linear-power weights, ``wapm-study``: WAPM with the
+   reference study's dBm weights, ``multilat``: the study's range-domain weighted
+   multilateration), optionally on the ``strongest_k`` readings only;
+2. the road constraint (``none``; ``project``: the fix projected onto the nearest road;
+   ``road-ml``: the maximum-likelihood position along the nearest road);
+3. the motion model (``raw``: the fix itself; ``cv``, ``ct``, ``imm``: the 2-D filters of
+   the batched engine; ``kf1d``: a 1-D nearly-constant-velocity KF along the road);
+4. the lifecycle (``services.tracking.lifecycle``): initiation, M-of-N confirmation, NIS
+   gating, coasting and deletion, out-of-order reports dropped.
+
+A road fix with along-road variance ``s2`` and across-road standard deviation ``c`` feeds a
+2-D filter as ``z`` = the road point with ``R = T diag(s2, c^2) T'``, ``T = [t n]`` the
+road's tangent and normal. The tracker is pushed batches: ``step(reports) -> estimates``;
+``tick(now_ms)`` coasts and deletes silent tracks.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from services.tracking.filters import BatchedIMM, BatchedKF1D, IMMParams
+from services.tracking.lifecycle import Lifecycle, LifecycleParams, TrackRecord
+from services.tracking.localization import (
+    RoadNetwork,
+    ml_fix,
+    range_multilateration,
+    road_ml_fix,
+    strongest_k,
+    wapm_fix,
+)
+from shared.contracts import RssiReport, TrackEstimate
+from shared.site import Channel, Site
+
+__all__ = ["TrackerConfig", "Tracker", "FixBatch"]
+
+FloatArray = npt.NDArray[np.float64]
+Positioning = Literal["ml", "wapm", "wapm-study", "multilat"]
+RoadMode = Literal["none", "project", "road-ml"]
+Motion = Literal["raw", "cv", "ct", "imm", "kf1d"]
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """How reports become tracks; the defaults are the most accurate pipeline."""
+
+    positioning: Positioning = "ml"
+    road: RoadMode = "road-ml"
+    motion: Motion = "kf1d"
+    strongest_k: int | None = None
+    imm: IMMParams = field(default_factory=IMMParams)
+    sigma_1d_mps2: float = 0.5
+    across_road_m: float = 1.5
+    road_snap_m: float = 25.0
+    init_speed_sigma_mps: float = 12.0
+    init_omega_sigma_radps: float = 0.3
+    lifecycle: LifecycleParams = field(default_factory=LifecycleParams)
+
+    def __post_init__(self) -> None:
+        if self.motion == "kf1d" and self.road == "none":
+            raise ValueError("motion 'kf1d' tracks along a road: choose road 'project' or 'road-ml'")
+        if self.strongest_k is not None and self.strongest_k < 1:
+            raise ValueError("strongest_k must be >= 1")
+
+
+@dataclass(frozen=True)
+class FixBatch:
+    """Position fixes of a batch of reports, in the local frame."""
+
+    xy: FloatArray  # (k, 2)
+    cov: FloatArray  # (k, 2, 2)
+    ok: npt.NDArray[np.bool_]  # (k,)
+    road: npt.NDArray[np.int64]  # (k,) road index, -1 when unconstrained
+    along: FloatArray  # (k,) along-road coordinate, m
+    var_along: FloatArray  # (k,) along-road variance, m^2
+    tangent: FloatArray  # (k, 2) unit tangent of the road at the fix
+
+
+class Tracker:
+    """Tracks every vehicle of a site from its RSSI reports."""
+
+    def __init__(self, site: Site, config: TrackerConfig | None = None) -> None:
+        self.site = site
+        self.config = config or TrackerConfig()
+        self.network = RoadNetwork.from_site(site)
+        self.lifecycle = Lifecycle(self.config.lifecycle)
+        self.counters: Counter[str] = self.lifecycle.counters
+        self.channel: Channel = site.channel
+        self._p0 = np.array(site.sensor_p0_dbm, dtype=float)
+        self._imm = BatchedIMM(self.config.imm, capacity=256)
+        self._kf1d = BatchedKF1D(self.config.sigma_1d_mps2, capacity=256)
+
+    # -- configuration -------------------------------------------------------------------
+
+    def set_channel(self, channel: Channel, p0_dbm: FloatArray | None = None) -> None:
+        """Use another channel from now on (for example a self-calibrated one)."""
+        self.channel = channel
+        self._p0 = np.full(len(self.site.sensors), channel.p0_dbm) if p0_dbm is None else p0_dbm
+
+    # -- positioning ---------------------------------------------------------------------
+
+    def rssi_matrix(self, reports: Sequence[RssiReport]) -> FloatArray:
+        """``(k, n_sensors)`` RSSI in dBm, NaN where a sensor was not heard."""
+        index = self.site.sensor_index
+        out = np.full((len(reports), len(index)), np.nan)
+        for row, report in enumerate(reports):
+            for reading in report.readings:
+                col = index.get(reading.sensor)
+                if col is None:
+                    self.counters["unknown_sensor_readings"] += 1
+                    continue
+                if math.isfinite(reading.rssi_dbm):
+                    prev = out[row, col]
+                    out[row, col] = reading.rssi_dbm if np.isnan(prev) else max(prev, reading.rssi_dbm)
+        return out
+
+    def fixes(self, rssi: FloatArray) -> FixBatch:
+        """Position every row of ``rssi`` and apply the road constraint."""
+        cfg = self.config
+        ch = self.channel
+        anchors = self.site.sensor_xy
+        if cfg.strongest_k is not None:
+            rssi = strongest_k(rssi, cfg.strongest_k)
+        if cfg.positioning == "ml":
+            f = ml_fix(rssi, anchors, self._p0, ch.gamma, max(ch.shadowing_db, 1.0),
+                       ch.antenna_height_m)
+        elif cfg.positioning == "wapm":
+            f = wapm_fix(rssi, anchors, weights="linear")
+        elif cfg.positioning == "wapm-study":
+            f = wapm_fix(rssi, anchors, weights="study")
+        else:
+            f = range_multilateration(rssi, anchors, self._p0, ch.gamma, ch.antenna_height_m)
+        k = len(rssi)
+        xy = np.array(f.xy, dtype=float)
+        cov = np.array(f.cov, dtype=float)
+        ok = np.array(f.ok, dtype=bool)
+        road = np.full(k, -1, dtype=np.int64)
+        along = np.zeros(k)
+        var_along = np.zeros(k)
+        tangent = np.zeros((k, 2))
+        if cfg.road == "none" or k == 0:
+            return FixBatch(xy, cov, ok, road, along, var_along, tangent)
+        proj = self.network.project(xy)
+        near = ok & (proj.distance_m <= cfg.road_snap_m)
+        road[near] = proj.road_idx[near]
+        tangent[:] = proj.tangent
+        along[:] = proj.along_m
+        # along-road variance of a projected fix: t' C t
+        var_along[:] = np.einsum("ki,kij,kj->k", proj.tangent, cov, proj.tangent)
+        if cfg.road == "road-ml" and np.any(near):
+            sel = np.flatnonzero(near)
+            r = road_ml_fix(rssi[sel], anchors, self._p0, ch.gamma, max(ch.shadowing_db, 1.0),
+                            ch.antenna_height_m, self.network, road[sel], along[sel])
+            along[sel] = r.along_m
+            var_along[sel] = r.var_along_m2
+            xy_sel, tan_sel = self.network.point_at(road[sel], r.along_m)
+            xy[sel] = xy_sel
+            tangent[sel] = tan_sel
+            ok[sel] &= r.ok
+        elif np.any(near):
+            xy[near] = proj.xy[near]
+        return FixBatch(xy, cov, ok, road, along, var_along, tangent)
+
+    def _road_measurement(self, fx: FixBatch, sel: npt.NDArray[np.int64]) -> tuple[FloatArray, FloatArray]:
+        """2-D measurement and covariance of the chosen fixes (road-aware where on a road)."""
+        z = fx.xy[sel]
+        R = fx.cov[sel].copy()
+        on = fx.road[sel] >= 0
+        if np.any(on):
+            t = fx.tangent[sel][on]
+            n = np.column_stack([-t[:, 1], t[:, 0]])
+            s2 = np.maximum(fx.var_along[sel][on], 0.05)
+            c2 = self.config.across_road_m**2
+            R[on] = s2[:, None, None] * t[:, :, None] * t[:, None, :] + c2 * (
+                n[:, :, None] * n[:, None, :]
+            )
+        return z, R
+
+    # -- tracking ------------------------------------------------------------------------
+
+    def step(self, reports: Sequence[RssiReport]) -> list[TrackEstimate]:
+        """Apply a batch of reports; one estimate per processed report, in batch order."""
+        out: list[TrackEstimate | None] = [None] * len(reports)
+        pending = list(range(len(reports)))
+        while pending:
+            # one round: at most one report per vehicle, earliest first
+            seen: set[str] = set()
+            this_round: list[int] = []
+            rest: list[int] = []
+            for i in sorted(pending, key=lambda j: reports[j].ts_ms):
+                v = reports[i].vehicle
+                (rest if v in seen else this_round).append(i)
+                seen.add(v)
+            for i, est in zip(this_round, self._round([reports[i] for i in this_round]), strict=True):
+                out[i] = est
+            pending = rest
+        return [e for e in out if e is not None]
+
+    def _round(self, reports: Sequence[RssiReport]) -> list[TrackEstimate | None]:
+        cfg = self.config
+        results: list[TrackEstimate | None] = [None] * len(reports)
+        admitted: list[int] = []
+        kinds: list[str] = []
+        for i, r in enumerate(reports):
+            a = self.lifecycle.admit(r.vehicle, r.ts_ms)
+            if a != "out_of_order":
+                admitted.append(i)
+                kinds.append(a)
+        if not admitted:
+            return results
+        fx = self.fixes(self.rssi_matrix([reports[i] for i in admitted]))
+        self.counters["reports"] += len(admitted)
+        new_rows: list[int] = []
+        cont_rows: list[int] = []
+        for row, (i, kind) in enumerate(zip(admitted, kinds, strict=True)):
+            rec = self.lifecycle.tracks.get(reports[i].vehicle)
+            if not fx.ok[row]:
+                self.counters["no_fix"] += 1
+                if kind == "new":
+                    continue
+            if kind == "new" or (rec is not None and self.lifecycle.lost(rec)):
+                if not fx.ok[row] or (cfg.motion == "kf1d" and fx.road[row] < 0):
+                    self.counters["no_fix"] += int(fx.ok[row])
+                    continue
+                new_rows.append(row)
+            else:
+                cont_rows.append(row)
+        recs: dict[int, TrackRecord] = {}
+        if new_rows:
+            self._initiate([reports[admitted[r]] for r in new_rows], fx, np.array(new_rows), recs)
+        if cont_rows:
+            self._continue([reports[admitted[r]] for r in cont_rows], fx, np.array(cont_rows), recs)
+        rows = sorted(recs)
+        if rows:
+            ests = self._estimates([reports[admitted[r]] for r in rows], [recs[r] for r in rows], fx,
+                                   np.array(rows))
+            for r, e in zip(rows, ests, strict=True):
+                results[admitted[r]] = e
+        return results
+
+    def _initiate(self, reports: Sequence[RssiReport], fx: FixBatch, rows: npt.NDArray[np.int64],
+                  recs: dict[int, TrackRecord]) -> None:
+        cfg = self.config
+        k = len(rows)
+        for r, rep in zip(rows, reports, strict=True):
+            old = self.lifecycle.tracks.get(rep.vehicle)
+            if old is not None:
+                self._release(old)
+        if cfg.motion == "raw":
+            for r, rep in zip(rows, reports, strict=True):
+                recs[int(r)] = self.lifecycle.start(rep.vehicle, -1, rep.ts_ms)
+            return
+        vs2 = cfg.init_speed_sigma_mps**2
+        if cfg.motion == "kf1d":
+            slots = self._kf1d.allocate(k)
+            x0 = np.column_stack([fx.along[rows], np.zeros(k)])
+            P0 = np.zeros((k, 2, 2))
+            P0[:, 0, 0] = np.maximum(fx.var_along[rows], 0.05)
+            P0[:, 1, 1] = vs2
+            self._kf1d.initiate(slots, x0, P0)
+        else:
+            slots = self._imm.allocate(k)
+            z, R = self._road_measurement(fx, rows)
+            x0 = np.zeros((k, 5))
+            x0[:, 0] = z[:, 0]
+            x0[:, 2] = z[:, 1]
+            P0 = np.zeros((k, 5, 5))
+            P0[:, 0, 0] = R[:, 0, 0]
+            P0[:, 0, 2] = P0[:, 2, 0] = R[:, 0, 1]
+            P0[:, 2, 2] = R[:, 1, 1]
+            P0[:, 1, 1] = P0[:, 3, 3] = vs2
+            P0[:, 4, 4] = cfg.init_omega_sigma_radps**2
+            self._imm.initiate(slots, x0, P0)
+        for r, rep, slot in zip(rows, reports, slots, strict=True):
+            rec = self.lifecycle.start(rep.vehicle, int(slot), rep.ts_ms)
+            rec.road = int(fx.road[r])
+            recs[int(r)] = rec
+
+    def _release(self, rec: TrackRecord) -> None:
+        if rec.slot < 0:
+            return
+        slots = np.array([rec.slot])
+        (self._kf1d if self.config.motion == "kf1d" else self._imm).release(slots)
+        rec.slot = -1
+
+    def _continue(self, reports: Sequence[RssiReport], fx: FixBatch, rows: npt.NDArray[np.int64],
+                  recs: dict[int, TrackRecord]) -> None:
+        cfg = self.config
+        lc = self.lifecycle
+        tracks = [lc.tracks[rep.vehicle] for rep in reports]
+        if cfg.motion == "raw":
+            for r, rep, rec in zip(rows, reports, tracks, strict=True):
+                lc.record(rec, rep.ts_ms, bool(fx.ok[r]))
+                recs[int(r)] = rec
+            return
+        slots = np.array([t.slot for t in tracks], dtype=np.int64)
+        dt = np.array([(rep.ts_ms - t.last_ms) / 1000.0 for rep, t in zip(reports, tracks, strict=True)])
+        ok = fx.ok[rows].copy()
+        if cfg.motion == "kf1d":
+            self._switch_roads(tracks, fx, rows, dt)
+            self._kf1d.predict(slots, dt)
+            zhat, hph = self._kf1d.predicted_measurement(slots)
+            z = fx.along[rows]
+            rvar = np.maximum(fx.var_along[rows], 0.05)
+            nis = (z - zhat) ** 2 / (hph + rvar)
+            ok &= fx.road[rows] == np.array([t.road for t in tracks])
+            gate = ok & ~self._gated(tracks, nis)
+            if np.any(gate):
+                self._kf1d.update(slots[gate], z[gate], rvar[gate])
+        else:
+            self._imm.predict(slots, dt)
+            zhat, hph = self._imm.predicted_measurement(slots)
+            z, R = self._road_measurement(fx, rows)
+            S = hph + R
+            d = z - zhat
+            nis = np.einsum("ki,kij,kj->k", d, np.linalg.inv(S), d)
+            gate = ok & ~self._gated(tracks, nis)
+            if np.any(gate):
+                self._imm.update(slots[gate], z[gate], R[gate])
+            if np.any(~gate):
+                self._imm.skip(slots[~gate])
+        for r, rep, rec, accepted, fix_ok in zip(rows, reports, tracks, gate, ok, strict=True):
+            if fix_ok and not accepted:
+                self.counters["gated_fixes"] += 1
+            lc.record(rec, rep.ts_ms, bool(accepted))
+            recs[int(r)] = rec
+
+    def _gated(self, tracks: Sequence[TrackRecord], nis: FloatArray) -> npt.NDArray[np.bool_]:
+        """Outlier fixes: only confirmed tracks gate (a young track's velocity is unknown)."""
+        confirmed = np.array([t.status == "confirmed" and t.updates >= 3 for t in tracks])
+        return confirmed & (nis > self.config.lifecycle.gate_nis)
+
+    def _switch_roads(self, tracks: Sequence[TrackRecord], fx: FixBatch,
+                      rows: npt.NDArray[np.int64], dt: FloatArray) -> None:
+        """Carry a 1-D track onto the road its fix is now on (at a junction)."""
+        for j, (r, rec) in enumerate(zip(rows, tracks, strict=True)):
+            new_road = int(fx.road[r])
+            if new_road < 0 or new_road == rec.road or not fx.ok[r]:
+                continue
+            slot = np.array([rec.slot])
+            x, P = self._kf1d.estimate(slot)
+            pos, tan = self.network.point_at(np.array([rec.road]), x[:, 0])
+            vel = tan[0] * x[0, 1]
+            proj = self.network.project_onto(np.array([new_road]), pos)
+            s_new = float(proj.along_m[0])
+            v_new = float(vel @ proj.tangent[0])
+            P_new = P.copy()
+            self._kf1d.initiate(slot, np.array([[s_new, v_new]]), P_new)
+            rec.road = new_road
+            self.counters["road_changes"] += 1
+            del j
+
+    # -- output --------------------------------------------------------------------------
+
+    def _estimates(self, reports: Sequence[RssiReport], tracks: Sequence[TrackRecord],
+                   fx: FixBatch, rows: npt.NDArray[np.int64]) -> list[TrackEstimate]:
+        cfg = self.config
+        k = len(rows)
+        road = np.array([t.road for t in tracks], dtype=np.int64)
+        along = np.full(k, np.nan)
+        if cfg.motion == "raw":
+            pos = fx.xy[rows]
+            vel = np.zeros((k, 2))
+            cov = fx.cov[rows]
+            probs: list[dict[str, float]] = [{} for _ in range(k)]
+            road = fx.road[rows]
+            along = np.where(road >= 0, fx.along[rows], np.nan)
+        elif cfg.motion == "kf1d":
+            slots = np.array([t.slot for t in tracks])
+            x, P = self._kf1d.estimate(slots)
+            pos, tan = self.network.point_at(road, x[:, 0])
+            vel = tan * x[:, 1:2]
+            nrm = np.column_stack([-tan[:, 1], tan[:, 0]])
+            cov = P[:, 0, 0, None, None] * tan[:, :, None] * tan[:, None, :] + (
+                cfg.across_road_m**2
+            ) * nrm[:, :, None] * nrm[:, None, :]
+            along = x[:, 0]
+            probs = [{"cv": 1.0, "ct": 0.0} for _ in range(k)]
+        else:
+            slots = np.array([t.slot for t in tracks])
+            x5, P5, mu = self._imm.estimate(slots)
+            pos = x5[:, [0, 2]]
+            vel = x5[:, [1, 3]]
+            cov = P5[:, [0, 2]][:, :, [0, 2]]
+            names = cfg.imm.models
+            probs = [{n: float(m[j]) for j, n in enumerate(names)} for m in mu]
+            proj = self.network.project(pos)
+            near = proj.distance_m <= cfg.road_snap_m
+            road = np.where(near, proj.road_idx, -1)
+            along = np.where(near, proj.along_m, np.nan)
+        lat, lon = self.site.frame.to_wgs84(pos[:, 0], pos[:, 1])
+        lat = np.atleast_1d(lat)
+        lon = np.atleast_1d(lon)
+        speed = np.hypot(vel[:, 0], vel[:, 1])
+        heading = np.degrees(np.arctan2(vel[:, 0], vel[:, 1])) % 360.0
+        ids = self.network.ids
+        out = []
+        for j, (rep, rec) in enumerate(zip(reports, tracks, strict=True)):
+            c = cov[j]
+            out.append(
+                TrackEstimate(
+                    vehicle=rep.vehicle,
+                    ts_ms=rep.ts_ms,
+                    lat=float(lat[j]),
+                    lon=float(lon[j]),
+                    x_m=float(pos[j, 0]),
+                    y_m=float(pos[j, 1]),
+                    vx_mps=float(vel[j, 0]),
+                    vy_mps=float(vel[j, 1]),
+                    cov_xy_m2=((float(c[0, 0]), float(c[0, 1])), (float(c[1, 0]), float(c[1, 1]))),
+                    model_probs=probs[j],
+                    status=rec.status,
+                    road=ids[int(road[j])] if road[j] >= 0 else None,
+                    along_m=None if not np.isfinite(along[j]) else float(along[j]),
+                    speed_mps=float(speed[j]),
+                    heading_deg=float(heading[j]) if heading[j] < 360.0 else 0.0,
+                    fix_method=f"{cfg.positioning}+{cfg.road}+{cfg.motion}",
+                )
+            )
+        return out
+
+    def tick(self, now_ms: int) -> tuple[list[str], list[str]]:
+        """Mark silent tracks coasting and delete long-silent ones; returns their vehicle ids."""
+        coasting, deleted = self.lifecycle.silent(now_ms)
+        for rec in deleted:
+            self._release(rec)
+        return [r.vehicle for r in coasting], [r.vehicle for r in deleted]

@@ -1,0 +1,115 @@
+"""Wire contracts: field names as firmware sends them, refusals with reasons, snapshots."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from shared import contracts
+from shared.contracts import (
+    ContractError,
+    GroundTruth,
+    OccupancyReport,
+    RssiReport,
+    TrackEstimate,
+    decode,
+    encode,
+)
+
+SNAPSHOTS = Path(__file__).parent / "schemas"
+CONTRACTS = [RssiReport, OccupancyReport, TrackEstimate, GroundTruth]
+
+FIRMWARE_RSSI = (
+    b'{"v": 1, "station": "obu-17", "vehicle": "car-17", "seq": 42, "ts_ms": 1765533600123,'
+    b' "readings": [{"sensor": "S01", "rssi_dbm": -67.5}]}'
+)
+FIRMWARE_OCC = (
+    b'{"v": 1, "sensor": "S01", "seq": 7, "ts_ms": 1765533600123, "occupied": true,'
+    b' "battery_v": 3.02}'
+)
+
+
+def test_firmware_rssi_report_parses_with_its_field_names() -> None:
+    r = decode(RssiReport, FIRMWARE_RSSI)
+    assert (r.station, r.vehicle, r.seq, r.ts_ms) == ("obu-17", "car-17", 42, 1765533600123)
+    assert r.readings[0].sensor == "S01" and r.readings[0].rssi_dbm == -67.5
+    assert json.loads(encode(r)) == json.loads(FIRMWARE_RSSI)
+
+
+def test_firmware_occupancy_report_parses_with_its_field_names() -> None:
+    o = decode(OccupancyReport, FIRMWARE_OCC)
+    assert (o.sensor, o.seq, o.occupied, o.battery_v) == ("S01", 7, True, 3.02)
+    assert json.loads(encode(o)) == json.loads(FIRMWARE_OCC)
+
+
+@pytest.mark.parametrize(
+    ("payload", "reason"),
+    [
+        (b'{"v": 1, "station": "obu-17"', "malformed_json"),
+        (b"[1, 2]", "not_an_object"),
+        (FIRMWARE_RSSI.replace(b"-67.5", b"NaN"), "malformed_json"),
+        (FIRMWARE_RSSI.replace(b"-67.5", b'"loud"'), "schema"),
+        (FIRMWARE_RSSI.replace(b'"v": 1', b'"v": 2'), "schema"),
+        (FIRMWARE_RSSI.replace(b'"seq": 42', b'"seq": -1'), "schema"),
+        (FIRMWARE_RSSI.replace(b'"seq": 42', b'"seq": 42, "extra": 1'), "schema"),
+        (FIRMWARE_RSSI.replace(b'"car-17"', b'""'), "schema"),
+        (FIRMWARE_RSSI.replace(b'"car-17"', b'"car 17/../x"'), "schema"),
+        (b"\xff\xfe", "malformed_json"),
+    ],
+)
+def test_bad_payloads_are_refused_with_a_reason(payload: bytes, reason: str) -> None:
+    with pytest.raises(ContractError) as info:
+        decode(RssiReport, payload)
+    assert info.value.reason == reason
+    assert info.value.detail
+
+
+def test_contracts_are_frozen() -> None:
+    r = decode(RssiReport, FIRMWARE_RSSI)
+    with pytest.raises(Exception, match="frozen"):
+        r.seq = 43  # type: ignore[misc]
+
+
+def test_examples_in_the_schemas_validate() -> None:
+    for model in CONTRACTS:
+        for example in model.model_json_schema().get("examples", []):
+            model.model_validate(example)
+
+
+@pytest.mark.parametrize("model", CONTRACTS, ids=lambda m: m.__name__)
+def test_json_schema_matches_its_snapshot(model: type) -> None:
+    """A breaking change to a contract fails here; regenerate deliberately with
+    PARKWISE_UPDATE_SNAPSHOTS=1 after bumping the schema version where needed."""
+    path = SNAPSHOTS / f"{model.__name__}.json"
+    schema = json.dumps(model.model_json_schema(), indent=2, sort_keys=True) + "\n"
+    if os.environ.get("PARKWISE_UPDATE_SNAPSHOTS") == "1":
+        path.write_text(schema)
+    assert path.exists(), f"missing snapshot {path}"
+    assert schema == path.read_text(), f"{model.__name__} schema changed"
+
+
+ids = st.from_regex(r"[A-Za-z0-9][A-Za-z0-9_.:-]{0,20}", fullmatch=True)
+readings = st.builds(
+    contracts.RssiReading,
+    sensor=ids,
+    rssi_dbm=st.floats(-130, 0, allow_nan=False),
+)
+
+
+@given(
+    station=ids,
+    vehicle=ids,
+    seq=st.integers(0, 2**62),
+    ts=st.integers(0, 2**52),
+    rs=st.lists(readings, max_size=30),
+)
+def test_encode_then_decode_is_identity(
+    station: str, vehicle: str, seq: int, ts: int, rs: list[contracts.RssiReading]
+) -> None:
+    r = RssiReport(station=station, vehicle=vehicle, seq=seq, ts_ms=ts, readings=tuple(rs))
+    assert decode(RssiReport, encode(r)) == r
