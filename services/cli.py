@@ -12,10 +12,12 @@ from rich.console import Console
 
 from shared.site import Site, SiteError, load_site
 
-app = typer.Typer(help="Parkwise: smart-parking platform.", no_args_is_help=True,
-                  pretty_exceptions_enable=False)
-bench_app = typer.Typer(help="Benchmarks: each prints a table and, last, one JSON line.",
-                        no_args_is_help=True)
+app = typer.Typer(
+    help="Parkwise: smart-parking platform.", no_args_is_help=True, pretty_exceptions_enable=False
+)
+bench_app = typer.Typer(
+    help="Benchmarks: each prints a table and, last, one JSON line.", no_args_is_help=True
+)
 site_app = typer.Typer(help="Site files: generate and check.", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
 app.add_typer(site_app, name="site")
@@ -80,7 +82,9 @@ def simulate(
 @app.command()
 def track(
     site: SiteArg,
-    reports: Annotated[Path, typer.Argument(help="RSSI reports, one JSON object a line (or a trace)")],
+    reports: Annotated[
+        Path, typer.Argument(help="RSSI reports, one JSON object a line (or a trace)")
+    ],
     out: Annotated[Path, typer.Option("--out", "-o", help="Track estimates to write")],
     positioning: Annotated[str, typer.Option(help="ml | wapm | wapm-study | multilat")] = "ml",
     road: Annotated[str, typer.Option(help="none | project | road-ml")] = "road-ml",
@@ -93,8 +97,17 @@ def track(
 
     s = open_site(site)
     try:
-        summary = track_file(s, reports, out, positioning=positioning, road=road, motion=motion,
-                             strongest_k=strongest, batch_ms=batch_ms, errors=err)
+        summary = track_file(
+            s,
+            reports,
+            out,
+            positioning=positioning,
+            road=road,
+            motion=motion,
+            strongest_k=strongest,
+            batch_ms=batch_ms,
+            errors=err,
+        )
     except OfflineError as exc:
         err.print(f"[red]error:[/] {exc}")
         raise typer.Exit(2) from exc
@@ -110,9 +123,14 @@ def bench_speed(
 
     console = Console()
     result = speed.run(steps=steps, console=console)
-    emit_json_line({"bench": "speed", "us_per_step_10000": result["us_per_step_10000"],
-                    "ratio_vs_filterpy_10000": result["ratio_vs_filterpy_10000"],
-                    "max_abs_dx_m": result["max_abs_dx_m"]})
+    emit_json_line(
+        {
+            "bench": "speed",
+            "us_per_step_10000": result["us_per_step_10000"],
+            "ratio_vs_filterpy_10000": result["ratio_vs_filterpy_10000"],
+            "max_abs_dx_m": result["max_abs_dx_m"],
+        }
+    )
 
 
 @bench_app.command("accuracy")
@@ -140,16 +158,20 @@ def site_grid(
     doc = generate_grid_for_spots(spots, seed)
     write_site(doc, out)
     s = load_site(out)
-    err.print(f"wrote {out}: {len(s.sensors)} spots, {len(s.roads)} roads, "
-              f"{len(s.zones)} zones, {len(s.panels)} panels")
+    err.print(
+        f"wrote {out}: {len(s.sensors)} spots, {len(s.roads)} roads, "
+        f"{len(s.zones)} zones, {len(s.panels)} panels"
+    )
 
 
 @site_app.command("check")
 def site_check(site: SiteArg) -> None:
     """Load a site file and print what it holds, or the first error in it."""
     s = open_site(site)
-    Console().print(f"{s.id} ({s.name}): {len(s.sensors)} sensors, {len(s.roads)} roads, "
-                    f"{len(s.zones)} zones, {len(s.panels)} panels")
+    Console().print(
+        f"{s.id} ({s.name}): {len(s.sensors)} sensors, {len(s.roads)} roads, "
+        f"{len(s.zones)} zones, {len(s.panels)} panels"
+    )
 
 
 @app.command()

@@ -35,7 +35,9 @@ class ErrorSink(Protocol):
     def print(self, *objects: Any) -> None: ...
 
 
-def iter_reports(path: Path, refused: Counter[str], errors: ErrorSink | None) -> Iterator[RssiReport]:
+def iter_reports(
+    path: Path, refused: Counter[str], errors: ErrorSink | None
+) -> Iterator[RssiReport]:
     """Yield the valid RSSI reports of a file, reporting each bad line once."""
     try:
         fh = path.open("rb")
@@ -66,15 +68,29 @@ def iter_reports(path: Path, refused: Counter[str], errors: ErrorSink | None) ->
                     errors.print(f"{path}:{lineno}: {exc.reason}: {exc.detail}", markup=False)
 
 
-def track_file(site: Site, reports: Path, out: Path, *, positioning: str = "ml",
-               road: str = "road-ml", motion: str = "kf1d", strongest_k: int | None = None,
-               batch_ms: int = 50, errors: ErrorSink | None = None,
-               config: TrackerConfig | None = None) -> dict[str, int]:
+def track_file(
+    site: Site,
+    reports: Path,
+    out: Path,
+    *,
+    positioning: str = "ml",
+    road: str = "road-ml",
+    motion: str = "kf1d",
+    strongest_k: int | None = None,
+    batch_ms: int = 50,
+    errors: ErrorSink | None = None,
+    config: TrackerConfig | None = None,
+) -> dict[str, int]:
     """Track every report of ``reports`` and write one estimate per processed report."""
     base = config or TrackerConfig()
     try:
-        cfg = replace(base, positioning=positioning, road=road, motion=motion,  # type: ignore[arg-type]
-                      strongest_k=strongest_k)
+        cfg = replace(
+            base,
+            positioning=positioning,
+            road=road,
+            motion=motion,  # type: ignore[arg-type]
+            strongest_k=strongest_k,
+        )
     except ValueError as exc:
         raise OfflineError(str(exc)) from exc
     if cfg.positioning not in ("ml", "wapm", "wapm-study", "multilat"):
@@ -134,6 +150,9 @@ def score_tracks(trace: Path, tracks: Path) -> dict[str, float]:
     if not errs:
         return {"estimates_scored": 0}
     a = np.asarray(errs)
-    return {"estimates_scored": float(len(a)), "mean_error_m": round(float(a.mean()), 3),
-            "rmse_m": round(float(np.sqrt(np.mean(a**2))), 3),
-            "p95_error_m": round(float(np.percentile(a, 95)), 3)}
+    return {
+        "estimates_scored": float(len(a)),
+        "mean_error_m": round(float(a.mean()), 3),
+        "rmse_m": round(float(np.sqrt(np.mean(a**2))), 3),
+        "p95_error_m": round(float(np.percentile(a, 95)), 3),
+    }

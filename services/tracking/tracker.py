@@ -62,6 +62,8 @@ class TrackerConfig:
     imm: IMMParams = field(default_factory=IMMParams)
     sigma_1d_mps2: float = 0.5
     across_road_m: float = 1.5
+    fix_var_scale: float = 8.0
+    candidate_road_m: float = 25.0
     road_snap_m: float = 25.0
     init_speed_sigma_mps: float = 12.0
     init_omega_sigma_radps: float = 0.3
@@ -69,7 +71,9 @@ class TrackerConfig:
 
     def __post_init__(self) -> None:
         if self.motion == "kf1d" and self.road == "none":
-            raise ValueError("motion 'kf1d' tracks along a road: choose road 'project' or 'road-ml'")
+            raise ValueError(
+                "motion 'kf1d' tracks along a road: choose road 'project' or 'road-ml'"
+            )
         if self.strongest_k is not None and self.strongest_k < 1:
             raise ValueError("strongest_k must be >= 1")
 
@@ -122,7 +126,9 @@ class Tracker:
                     continue
                 if math.isfinite(reading.rssi_dbm):
                     prev = out[row, col]
-                    out[row, col] = reading.rssi_dbm if np.isnan(prev) else max(prev, reading.rssi_dbm)
+                    out[row, col] = (
+                        reading.rssi_dbm if np.isnan(prev) else max(prev, reading.rssi_dbm)
+                    )
         return out
 
     def fixes(self, rssi: FloatArray) -> FixBatch:
@@ -133,17 +139,21 @@ class Tracker:
         if cfg.strongest_k is not None:
             rssi = strongest_k(rssi, cfg.strongest_k)
         if cfg.positioning == "ml":
-            f = ml_fix(rssi, anchors, self._p0, ch.gamma, max(ch.shadowing_db, 1.0),
-                       ch.antenna_height_m)
+            f = ml_fix(
+                rssi, anchors, self._p0, ch.gamma, max(ch.shadowing_db, 1.0), ch.antenna_height_m
+            )
         elif cfg.positioning == "wapm":
             f = wapm_fix(rssi, anchors, weights="linear")
         elif cfg.positioning == "wapm-study":
             f = wapm_fix(rssi, anchors, weights="study")
         else:
-            f = range_multilateration(rssi, anchors, self._p0, ch.gamma, ch.antenna_height_m)
+            f = range_multilateration(
+                rssi, anchors, self._p0, ch.gamma, max(ch.shadowing_db, 1.0), ch.antenna_height_m
+            )
         k = len(rssi)
         xy = np.array(f.xy, dtype=float)
-        cov = np.array(f.cov, dtype=float)
+        # the Fisher covariance ignores correlated shadowing and sensor offsets: inflate it
+        cov = np.array(f.cov, dtype=float) * cfg.fix_var_scale
         ok = np.array(f.ok, dtype=bool)
         road = np.full(k, -1, dtype=np.int64)
         along = np.zeros(k)
@@ -160,19 +170,31 @@ class Tracker:
         var_along[:] = np.einsum("ki,kij,kj->k", proj.tangent, cov, proj.tangent)
         if cfg.road == "road-ml" and np.any(near):
             sel = np.flatnonzero(near)
-            r = road_ml_fix(rssi[sel], anchors, self._p0, ch.gamma, max(ch.shadowing_db, 1.0),
-                            ch.antenna_height_m, self.network, road[sel], along[sel])
-            along[sel] = r.along_m
-            var_along[sel] = r.var_along_m2
-            xy_sel, tan_sel = self.network.point_at(road[sel], r.along_m)
-            xy[sel] = xy_sel
-            tangent[sel] = tan_sel
-            ok[sel] &= r.ok
+            r = road_ml_fix(
+                rssi[sel],
+                anchors,
+                self._p0,
+                ch.gamma,
+                max(ch.shadowing_db, 1.0),
+                ch.antenna_height_m,
+                self.network,
+                candidate_m=cfg.candidate_road_m,
+            )
+            good = r.ok
+            sel_ok = sel[good]
+            road[sel_ok] = r.road_idx[good]
+            along[sel_ok] = r.along_m[good]
+            var_along[sel_ok] = r.var_along[good] * cfg.fix_var_scale
+            xy[sel_ok] = r.xy[good]
+            tangent[sel_ok] = r.tangent[good]
+            road[sel[~good]] = -1
         elif np.any(near):
             xy[near] = proj.xy[near]
         return FixBatch(xy, cov, ok, road, along, var_along, tangent)
 
-    def _road_measurement(self, fx: FixBatch, sel: npt.NDArray[np.int64]) -> tuple[FloatArray, FloatArray]:
+    def _road_measurement(
+        self, fx: FixBatch, sel: npt.NDArray[np.int64]
+    ) -> tuple[FloatArray, FloatArray]:
         """2-D measurement and covariance of the chosen fixes (road-aware where on a road)."""
         z = fx.xy[sel]
         R = fx.cov[sel].copy()
@@ -202,7 +224,9 @@ class Tracker:
                 v = reports[i].vehicle
                 (rest if v in seen else this_round).append(i)
                 seen.add(v)
-            for i, est in zip(this_round, self._round([reports[i] for i in this_round]), strict=True):
+            for i, est in zip(
+                this_round, self._round([reports[i] for i in this_round]), strict=True
+            ):
                 out[i] = est
             pending = rest
         return [e for e in out if e is not None]
@@ -243,14 +267,20 @@ class Tracker:
             self._continue([reports[admitted[r]] for r in cont_rows], fx, np.array(cont_rows), recs)
         rows = sorted(recs)
         if rows:
-            ests = self._estimates([reports[admitted[r]] for r in rows], [recs[r] for r in rows], fx,
-                                   np.array(rows))
+            ests = self._estimates(
+                [reports[admitted[r]] for r in rows], [recs[r] for r in rows], fx, np.array(rows)
+            )
             for r, e in zip(rows, ests, strict=True):
                 results[admitted[r]] = e
         return results
 
-    def _initiate(self, reports: Sequence[RssiReport], fx: FixBatch, rows: npt.NDArray[np.int64],
-                  recs: dict[int, TrackRecord]) -> None:
+    def _initiate(
+        self,
+        reports: Sequence[RssiReport],
+        fx: FixBatch,
+        rows: npt.NDArray[np.int64],
+        recs: dict[int, TrackRecord],
+    ) -> None:
         cfg = self.config
         k = len(rows)
         for r, rep in zip(rows, reports, strict=True):
@@ -294,8 +324,13 @@ class Tracker:
         (self._kf1d if self.config.motion == "kf1d" else self._imm).release(slots)
         rec.slot = -1
 
-    def _continue(self, reports: Sequence[RssiReport], fx: FixBatch, rows: npt.NDArray[np.int64],
-                  recs: dict[int, TrackRecord]) -> None:
+    def _continue(
+        self,
+        reports: Sequence[RssiReport],
+        fx: FixBatch,
+        rows: npt.NDArray[np.int64],
+        recs: dict[int, TrackRecord],
+    ) -> None:
         cfg = self.config
         lc = self.lifecycle
         tracks = [lc.tracks[rep.vehicle] for rep in reports]
@@ -305,7 +340,9 @@ class Tracker:
                 recs[int(r)] = rec
             return
         slots = np.array([t.slot for t in tracks], dtype=np.int64)
-        dt = np.array([(rep.ts_ms - t.last_ms) / 1000.0 for rep, t in zip(reports, tracks, strict=True)])
+        dt = np.array(
+            [(rep.ts_ms - t.last_ms) / 1000.0 for rep, t in zip(reports, tracks, strict=True)]
+        )
         ok = fx.ok[rows].copy()
         if cfg.motion == "kf1d":
             self._switch_roads(tracks, fx, rows, dt)
@@ -338,11 +375,16 @@ class Tracker:
 
     def _gated(self, tracks: Sequence[TrackRecord], nis: FloatArray) -> npt.NDArray[np.bool_]:
         """Outlier fixes: only confirmed tracks gate (a young track's velocity is unknown)."""
-        confirmed = np.array([t.status == "confirmed" and t.updates >= 3 for t in tracks])
+        confirmed = np.array([t.status == "confirmed" and t.updates >= 5 for t in tracks])
         return confirmed & (nis > self.config.lifecycle.gate_nis)
 
-    def _switch_roads(self, tracks: Sequence[TrackRecord], fx: FixBatch,
-                      rows: npt.NDArray[np.int64], dt: FloatArray) -> None:
+    def _switch_roads(
+        self,
+        tracks: Sequence[TrackRecord],
+        fx: FixBatch,
+        rows: npt.NDArray[np.int64],
+        dt: FloatArray,
+    ) -> None:
         """Carry a 1-D track onto the road its fix is now on (at a junction)."""
         for j, (r, rec) in enumerate(zip(rows, tracks, strict=True)):
             new_road = int(fx.road[r])
@@ -363,8 +405,13 @@ class Tracker:
 
     # -- output --------------------------------------------------------------------------
 
-    def _estimates(self, reports: Sequence[RssiReport], tracks: Sequence[TrackRecord],
-                   fx: FixBatch, rows: npt.NDArray[np.int64]) -> list[TrackEstimate]:
+    def _estimates(
+        self,
+        reports: Sequence[RssiReport],
+        tracks: Sequence[TrackRecord],
+        fx: FixBatch,
+        rows: npt.NDArray[np.int64],
+    ) -> list[TrackEstimate]:
         cfg = self.config
         k = len(rows)
         road = np.array([t.road for t in tracks], dtype=np.int64)
@@ -382,9 +429,10 @@ class Tracker:
             pos, tan = self.network.point_at(road, x[:, 0])
             vel = tan * x[:, 1:2]
             nrm = np.column_stack([-tan[:, 1], tan[:, 0]])
-            cov = P[:, 0, 0, None, None] * tan[:, :, None] * tan[:, None, :] + (
-                cfg.across_road_m**2
-            ) * nrm[:, :, None] * nrm[:, None, :]
+            cov = (
+                P[:, 0, 0, None, None] * tan[:, :, None] * tan[:, None, :]
+                + (cfg.across_road_m**2) * nrm[:, :, None] * nrm[:, None, :]
+            )
             along = x[:, 0]
             probs = [{"cv": 1.0, "ct": 0.0} for _ in range(k)]
         else:

@@ -76,8 +76,12 @@ def test_loss_after_consecutive_gated_fixes() -> None:
 
 @pytest.mark.parametrize(
     "kwargs",
-    [{"confirm_m": 0}, {"confirm_m": 4, "confirm_n": 3}, {"coast_after_s": 10, "delete_after_s": 5},
-     {"gate_nis": 0}],
+    [
+        {"confirm_m": 0},
+        {"confirm_m": 4, "confirm_n": 3},
+        {"coast_after_s": 10, "delete_after_s": 5},
+        {"gate_nis": 0},
+    ],
 )
 def test_bad_parameters_are_refused(kwargs: dict[str, float]) -> None:
     with pytest.raises(ValueError):

@@ -1,0 +1,595 @@
+"""Multilateration: maximum-likelihood fixes in the RSSI domain, and the study's baseline.
+
+RSSI-domain maximum likelihood (``ml_fix``). With the log-distance channel (``ranging``)
+and i.i.d. Gaussian shadowing, the log-likelihood of a position ``x`` given the readings
+``r_i`` of the heard anchors ``H`` is, up to a constant, ``-C(x) / (2 sigma^2)`` with
+
+    C(x) = sum_{i in H} e_i(x)^2,     e_i(x) = r_i - m_i(x),
+    m_i(x) = P0_i - 5 gamma log10(|x - a_i|^2 + h^2).
+
+It is minimised by Levenberg-Marquardt, vectorized over the reports of a batch: with the
+Jacobian ``J_i = d m_i / d x = -(10 gamma / ln 10) (x - a_i) / d_i^2`` (a row per heard
+anchor),
+
+    A = J' J,   g = J' e,   (A + lambda diag(A) + eps tr(A) I) delta = g,
+
+a step is kept where it lowers ``C`` (``lambda /= 3``) and refused otherwise
+(``lambda *= 10``); every 2 x 2 system is solved in closed form. The start is the
+linear-power WAPM fix of the strongest ``k_start`` readings. The covariance is the
+inverse Fisher information at the solution,
+
+    P = sigma^2 (J' J)^-1,
+
+optionally inflated by the reduced chi-square ``max(1, C / ((m - 2) sigma^2))`` when the
+channel is doubtful. Reports with fewer than ``min_sensors`` (default 3) heard anchors,
+or whose ``J' J`` is singular at the solution, get the WAPM fix of their readings instead,
+flagged in ``Fixes.fallback`` (or ``ok`` False with ``fallback="none"``).
+
+The study's range-domain multilateration (``range_multilateration``): ranges from the
+inverted channel, ``rho_i = horizontal_range(r_i)``, then
+
+    x_hat = argmin_x sum_i w_i (|x - a_i| - rho_i)^2,
+
+solved per report by ``scipy.optimize.least_squares`` (the comparison baseline; slow).
+``w_i`` is 1 for heard anchors (the study's 1/0 weights) or, with
+``weights="inverse_variance"``, ``1 / var(rho_i)`` with the delta-method range spread
+``sd(rho_i) = s d_i^2 / rho_i``, ``s = sigma ln 10 / (10 gamma)``. Its covariance is the
+sandwich ``(J'WJ)^-1 J'W S W J (J'WJ)^-1`` with ``S = diag(var rho_i)``.
+
+Road-constrained maximum likelihood (``road_ml_fix``), the study's projection line
+generalised to a network: the same ``C`` minimised over the along-road coordinate ``s``
+of a road, ``x = p(s)`` (``RoadNetwork.point_at``). A grid of ``step_m`` over a window of
+``+- window_m`` around the projection of the start point finds the two lowest basins; each
+is refined by a 1-D Levenberg-Marquardt (Newton curvature when positive) with
+``dm_i/ds = J_i t`` (``t`` the segment tangent) within ``+- step_m`` of the grid point,
+that bracket split at the polyline's vertices: the cost has a kink at a vertex and each
+adjacent segment can hold its own minimum, so each piece is solved on its own segment and
+the lowest cost wins.
+The along-road variance is the inverse 1-D Fisher information
+
+    var(s) = sigma^2 / sum_i (J_i t)^2.
+
+The road is given per report (``road_idx``, e.g. the tracker's current road), or as
+explicit ``(report, road)`` candidate pairs, or else every road within ``candidate_m`` of
+the start is a candidate (the nearest road if none is); the lowest cost wins.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+from scipy.optimize import least_squares
+
+from services.tracking.localization.projection import RoadNetwork
+from services.tracking.localization.ranging import (
+    FloatArray,
+    horizontal_range,
+    log_range_sigma,
+)
+from services.tracking.localization.wapm import (
+    BoolArray,
+    Fixes,
+    IntArray,
+    linear_wapm_xy,
+    wapm_fix,
+)
+
+__all__ = [
+    "RoadFixes",
+    "ml_cost",
+    "ml_fix",
+    "range_multilateration",
+    "road_ml_fix",
+]
+
+Fallback = Literal["wapm", "none"]
+LN10 = math.log(10.0)
+
+
+BLOCK_ELEMENTS = 12000  # work arrays per block: small enough to stay in cache
+
+
+@dataclass(frozen=True)
+class _Heard:
+    """A batch compacted to its heard readings, padded to the widest row (weight 0).
+
+    Arrays are ``(M, N)``: heard-reading slot first, so reductions run over rows.
+    """
+
+    ax: FloatArray  # (M, N) anchor x
+    ay: FloatArray  # (M, N) anchor y
+    r0: FloatArray  # (M, N) rssi - P0, 0 where padded
+    w: FloatArray  # (M, N) 1 heard, 0 padded
+    n_used: IntArray  # (N,)
+
+    def take(self, rows: IntArray | slice) -> _Heard:
+        """The same readings for a subset of reports."""
+        return _Heard(
+            self.ax[:, rows],
+            self.ay[:, rows],
+            self.r0[:, rows],
+            self.w[:, rows],
+            self.n_used[rows],
+        )
+
+
+def _compact(rssi: npt.ArrayLike, anchors: npt.ArrayLike, p0: npt.ArrayLike) -> _Heard:
+    r = np.asarray(rssi, dtype=float)
+    if r.ndim == 1:
+        r = r[None, :]
+    a = np.asarray(anchors, dtype=float)
+    if r.ndim != 2 or a.shape != (r.shape[1], 2):
+        raise ValueError(f"rssi (N, n) and anchors (n, 2) expected, got {r.shape}, {a.shape}")
+    p = np.broadcast_to(np.asarray(p0, dtype=float), (r.shape[1],))
+    heard = np.isfinite(r)
+    n_used = heard.sum(axis=1).astype(np.intp)
+    width = int(n_used.max()) if r.shape[0] else 0
+    if width < 0.75 * r.shape[1]:
+        idx = np.argsort(~heard, axis=1, kind="stable")[:, :width].T
+        mask = np.take_along_axis(heard.T, idx, axis=0)
+        r0 = np.take_along_axis(r.T, idx, axis=0) - p[idx]
+        ax, ay = a[idx, 0], a[idx, 1]
+    else:
+        mask = heard.T
+        r0 = r.T - p[:, None]
+        ax = np.broadcast_to(a[:, 0, None], mask.shape)
+        ay = np.broadcast_to(a[:, 1, None], mask.shape)
+    return _Heard(
+        ax=np.ascontiguousarray(ax),
+        ay=np.ascontiguousarray(ay),
+        r0=np.ascontiguousarray(np.where(mask, r0, 0.0)),
+        w=np.ascontiguousarray(mask, dtype=float),
+        n_used=n_used,
+    )
+
+
+def _blocks(n: int, width: int) -> list[slice]:
+    size = max(16, BLOCK_ELEMENTS // max(width, 1))
+    return [slice(lo, min(lo + size, n)) for lo in range(0, n, size)]
+
+
+def _terms(
+    hd: _Heard, x: FloatArray, y: FloatArray, gamma: float, h2: float
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Residuals ``e``, Jacobian ``d m / d (x, y)`` and ``c = -2 k1 w / q``, all ``(M, N)``."""
+    k1 = 5.0 * gamma / LN10
+    dx = x - hd.ax
+    dy = y - hd.ay
+    q = dx * dx
+    q += dy * dy
+    q += h2
+    e = np.log(q)
+    e *= k1
+    e += hd.r0
+    e *= hd.w
+    c = hd.w / q
+    c *= -2.0 * k1
+    dx *= c
+    dy *= c
+    return e, dx, dy, c
+
+
+def _normal(hd: _Heard, x: FloatArray, y: FloatArray, gamma: float, h2: float) -> FloatArray:
+    """``(9, N)``: ``C``, ``J'J`` (11, 12, 22), ``J'e`` (1, 2), Newton Hessian/2 (11, 12, 22)."""
+    e, jx, jy, c = _terms(hd, x, y, gamma, h2)
+    k1 = 5.0 * gamma / LN10
+    out = np.empty((9, x.shape[0]))
+    s = "ij,ij->j"
+    np.einsum(s, e, e, out=out[0])
+    np.einsum(s, jx, jx, out=out[1])
+    np.einsum(s, jx, jy, out=out[2])
+    np.einsum(s, jy, jy, out=out[3])
+    np.einsum(s, jx, e, out=out[4])
+    np.einsum(s, jy, e, out=out[5])
+    sc = np.einsum(s, e, c)
+    ejx = e * jx
+    ejy = e * jy
+    out[6] = out[1] - sc - np.einsum(s, ejx, jx) / k1
+    out[7] = out[2] - np.einsum(s, ejx, jy) / k1
+    out[8] = out[3] - sc - np.einsum(s, ejy, jy) / k1
+    return out
+
+
+def ml_cost(
+    xy: npt.ArrayLike,
+    rssi: npt.ArrayLike,
+    anchors: npt.ArrayLike,
+    p0: npt.ArrayLike,
+    gamma: float,
+    h_m: float,
+) -> FloatArray:
+    """RSSI-domain cost ``C(x)`` (dB^2) of positions ``(N, 2)`` for their reports."""
+    hd = _compact(rssi, anchors, p0)
+    p = np.asarray(xy, dtype=float).reshape(-1, 2)
+    e = _terms(hd, p[:, 0].copy(), p[:, 1].copy(), gamma, h_m * h_m)[0]
+    return np.asarray(np.einsum("ij,ij->j", e, e))
+
+
+def _lm_block(
+    hd: _Heard, x: FloatArray, y: FloatArray, gamma: float, h2: float, iters: int, tol_m: float
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Levenberg-Marquardt on one block of reports from ``(x, y)``; returns the normals.
+
+    Converged reports drop out of the working set once it has shrunk by half.
+    """
+    x, y = x.copy(), y.copy()
+    nrm_all = _normal(hd, x, y, gamma, h2)
+    lam_all = np.full(x.shape, 1e-3)
+    act = np.arange(x.size)
+    sub, xs, ys, nrm, lam = hd, x, y, nrm_all, lam_all
+    for _ in range(iters):
+        cost, a11, a12, a22, g1, g2, n11, n12, n22 = nrm
+        newton = (n11 > 0) & (n11 * n22 - n12 * n12 > 0)
+        b11 = np.where(newton, n11, a11)
+        b12 = np.where(newton, n12, a12)
+        b22 = np.where(newton, n22, a22)
+        eps = 1e-9 * (b11 + b22) + 1e-300
+        b11 = b11 * (1.0 + lam) + eps
+        b22 = b22 * (1.0 + lam) + eps
+        det = b11 * b22 - b12 * b12
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sx = (b22 * g1 - b12 * g2) / det
+            sy = (b11 * g2 - b12 * g1) / det
+        xt = xs + sx
+        yt = ys + sy
+        trial = _normal(sub, xt, yt, gamma, h2)
+        better = trial[0] < cost
+        xs = np.where(better, xt, xs)
+        ys = np.where(better, yt, ys)
+        nrm = np.where(better, trial, nrm)
+        lam = np.where(better, lam / 3.0, np.minimum(lam * 10.0, 1e12))
+        moving = (sx * sx + sy * sy > tol_m * tol_m) & (lam < 1e12)
+        n_moving = int(np.count_nonzero(moving))
+        if n_moving == 0 or 2 * n_moving < act.size:
+            x[act], y[act], nrm_all[:, act], lam_all[act] = xs, ys, nrm, lam
+            if n_moving == 0:
+                break
+            keep = np.flatnonzero(moving)
+            act = act[keep]
+            sub = sub.take(keep)
+            xs, ys, nrm, lam = xs[keep], ys[keep], nrm[:, keep], lam[keep]
+    else:
+        x[act], y[act], nrm_all[:, act], lam_all[act] = xs, ys, nrm, lam
+    return x, y, nrm_all
+
+
+def ml_fix(
+    rssi: npt.ArrayLike,
+    anchors: npt.ArrayLike,
+    p0: npt.ArrayLike,
+    gamma: float,
+    sigma_db: float,
+    h_m: float,
+    x0: npt.ArrayLike | None = None,
+    iters: int = 8,
+    *,
+    tol_m: float = 1e-4,
+    k_start: int = 4,
+    min_sensors: int = 3,
+    inflate: bool = False,
+    fallback: Fallback = "wapm",
+) -> Fixes:
+    """Maximum-likelihood fixes (batched Levenberg-Marquardt) with Fisher covariances."""
+    hd = _compact(rssi, anchors, p0)
+    n = hd.n_used.shape[0]
+    if x0 is None:
+        r = np.asarray(rssi, dtype=float).reshape(n, -1)
+        p = linear_wapm_xy(r, np.asarray(anchors, dtype=float), k_start)
+        p[~np.isfinite(p)] = 0.0
+    else:
+        p = np.array(x0, dtype=float).reshape(n, 2)
+    x, y = p[:, 0].copy(), p[:, 1].copy()
+    cost, a11, a12, a22 = (np.zeros(n) for _ in range(4))
+    h2 = h_m * h_m
+    for blk in _blocks(n, hd.ax.shape[0]):
+        xb, yb, nb = _lm_block(hd.take(blk), x[blk], y[blk], gamma, h2, iters, tol_m)
+        x[blk], y[blk] = xb, yb
+        cost[blk], a11[blk], a12[blk], a22[blk] = nb[0], nb[1], nb[2], nb[3]
+    det = a11 * a22 - a12 * a12
+    well = (
+        (hd.n_used >= max(min_sensors, 1))
+        & np.isfinite(det)
+        & (det > 1e-12 * (a11 + a22) ** 2)
+        & np.isfinite(x)
+        & np.isfinite(y)
+    )
+    safe = np.where(well, det, 1.0)
+    scale = np.full(n, sigma_db**2)
+    if inflate:
+        dof = np.maximum(hd.n_used - 2, 1)
+        scale = scale * np.maximum(1.0, cost / (dof * sigma_db**2))
+    cov = np.empty((n, 2, 2))
+    cov[:, 0, 0] = scale * a22 / safe
+    cov[:, 1, 1] = scale * a11 / safe
+    cov[:, 0, 1] = cov[:, 1, 0] = -scale * a12 / safe
+    xy = np.column_stack([x, y])
+    ok = well.copy()
+    fell_back = np.zeros(n, dtype=bool)
+    bad = ~well
+    if np.any(bad):
+        if fallback == "wapm":
+            start = wapm_fix(np.asarray(rssi, dtype=float).reshape(n, -1)[bad], anchors)
+            xy[bad] = start.xy
+            cov[bad] = start.cov
+            ok[bad] = start.ok
+            fell_back[bad] = start.ok
+        else:
+            xy[bad] = np.nan
+            cov[bad] = np.nan
+    return Fixes(xy=xy, cov=cov, ok=ok, n_used=hd.n_used, fallback=fell_back)
+
+
+def range_multilateration(
+    rssi: npt.ArrayLike,
+    anchors: npt.ArrayLike,
+    p0: npt.ArrayLike,
+    gamma: float,
+    sigma_db: float,
+    h_m: float,
+    x0: npt.ArrayLike | None = None,
+    *,
+    weights: Literal["uniform", "inverse_variance"] = "uniform",
+    min_sensors: int = 3,
+) -> Fixes:
+    """The study's weighted range-domain multilateration, one least_squares per report."""
+    r = np.asarray(rssi, dtype=float)
+    r = r[None, :] if r.ndim == 1 else r
+    a = np.asarray(anchors, dtype=float)
+    p = np.broadcast_to(np.asarray(p0, dtype=float), (a.shape[0],))
+    n = r.shape[0]
+    start = wapm_fix(r, a, "linear", 4)
+    init = start.xy if x0 is None else np.asarray(x0, dtype=float).reshape(n, 2)
+    s = log_range_sigma(sigma_db, gamma)
+    xy = np.full((n, 2), np.nan)
+    cov = np.full((n, 2, 2), np.nan)
+    ok = np.zeros(n, dtype=bool)
+    n_used = np.isfinite(r).sum(axis=1).astype(np.intp)
+    for k in range(n):
+        heard = np.isfinite(r[k])
+        if n_used[k] < min_sensors or not np.all(np.isfinite(init[k])):
+            continue
+        ai = a[heard]
+        rho = horizontal_range(r[k, heard], p[heard], gamma, h_m)
+        d = np.sqrt(rho * rho + h_m * h_m)
+        var = (s * d * d / np.maximum(rho, 0.5)) ** 2
+        w = 1.0 / var if weights == "inverse_variance" else np.ones_like(rho)
+        sw = np.sqrt(w)
+
+        def fun(
+            v: FloatArray, ai: FloatArray = ai, rho: FloatArray = rho, sw: FloatArray = sw
+        ) -> FloatArray:
+            return np.asarray(sw * (np.hypot(v[0] - ai[:, 0], v[1] - ai[:, 1]) - rho))
+
+        sol = least_squares(fun, init[k], method="lm")
+        v = sol.x
+        u = v[None, :] - ai
+        jac = u / np.maximum(np.linalg.norm(u, axis=1), 1e-9)[:, None]
+        bread = jac.T @ (w[:, None] * jac)
+        meat = jac.T @ ((w * w * var)[:, None] * jac)
+        try:
+            binv = np.linalg.inv(bread)
+        except np.linalg.LinAlgError:
+            continue
+        xy[k] = v
+        cov[k] = binv @ meat @ binv
+        ok[k] = bool(sol.success)
+    return Fixes(xy=xy, cov=cov, ok=ok, n_used=n_used)
+
+
+@dataclass(frozen=True)
+class RoadFixes:
+    """Road-constrained fixes: the road, the along-road coordinate and its variance."""
+
+    road_idx: IntArray  # (N,)
+    along_m: FloatArray  # (N,)
+    xy: FloatArray  # (N, 2) point on the road
+    tangent: FloatArray  # (N, 2) unit road tangent at the point
+    var_along: FloatArray  # (N,) m^2, inverse 1-D Fisher information
+    cost: FloatArray  # (N,) RSSI-domain cost C at the solution, dB^2
+    ok: BoolArray  # (N,)
+    n_used: IntArray  # (N,)
+
+    @property
+    def cov(self) -> FloatArray:
+        """Rank-one 2-D covariance ``var_along t t'`` (N, 2, 2)."""
+        t = self.tangent
+        return np.asarray(self.var_along[:, None, None] * t[:, :, None] * t[:, None, :])
+
+    def __len__(self) -> int:
+        return int(self.along_m.shape[0])
+
+
+def _road_grid(
+    hd: _Heard,
+    net: RoadNetwork,
+    road: IntArray,
+    s0: FloatArray,
+    gamma: float,
+    h2: float,
+    offsets: FloatArray,
+) -> tuple[FloatArray, FloatArray]:
+    """The two lowest grid local minima ``s`` of each report on its road (``s0 + offsets``).
+
+    The second equals the first where the grid has a single local minimum.
+    """
+    grid = np.clip(s0[:, None] + offsets[None, :], 0.0, net.lengths_m[road][:, None])
+    pts, _ = net.point_at(road[:, None], grid)
+    k1 = 5.0 * gamma / LN10
+    best = np.empty(road.size)
+    second = np.empty(road.size)
+    for blk in _blocks(road.size, hd.ax.shape[0] * offsets.size):
+        dx = pts[None, blk, :, 0] - hd.ax[:, blk, None]
+        dy = pts[None, blk, :, 1] - hd.ay[:, blk, None]
+        q = dx * dx
+        q += dy * dy
+        q += h2
+        e = np.log(q)
+        e *= k1
+        e += hd.r0[:, blk, None]
+        e *= hd.w[:, blk, None]
+        cost = np.einsum("mij,mij->ij", e, e)
+        padded = np.pad(cost, ((0, 0), (1, 1)), constant_values=np.inf)
+        local = (cost <= padded[:, :-2]) & (cost <= padded[:, 2:])
+        ranked = np.argsort(np.where(local, cost, np.inf), axis=1)[:, :2]
+        rows = np.arange(cost.shape[0])
+        two = np.isfinite(np.where(local, cost, np.inf)[rows, ranked[:, 1]])
+        g = grid[blk]
+        best[blk] = g[rows, ranked[:, 0]]
+        second[blk] = np.where(two, g[rows, ranked[:, 1]], best[blk])
+    return best, second
+
+
+def _road_refine(
+    hd: _Heard,
+    net: RoadNetwork,
+    seg: IntArray,
+    s: FloatArray,
+    lo: FloatArray,
+    hi: FloatArray,
+    gamma: float,
+    h2: float,
+    iters: int,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """1-D Levenberg-Marquardt over ``s`` in ``[lo, hi]``, a bracket within one segment."""
+    a = net.seg_a[seg]
+    t = net.seg_tangent[seg]
+    s0 = net.seg_s0[seg]
+    k1 = 5.0 * gamma / LN10
+
+    def evaluate(sv: FloatArray) -> FloatArray:
+        u = sv - s0
+        e, jx, jy, c = _terms(hd, a[:, 0] + u * t[:, 0], a[:, 1] + u * t[:, 1], gamma, h2)
+        j = jx * t[:, 0]
+        j += jy * t[:, 1]
+        s2 = "ij,ij->j"
+        gg = np.einsum(s2, j, j)
+        newton = gg - np.einsum(s2, e, c) - np.einsum(s2, e * j, j) / k1
+        return np.stack([np.einsum(s2, e, e), np.einsum(s2, j, e), gg, newton])
+
+    s = np.clip(s, lo, hi)
+    cur = evaluate(s)
+    lam = np.full(seg.size, 1e-3)
+    for _ in range(iters):
+        cost, ge, gg, hn = cur
+        curv = np.where(hn > 0, hn, gg)
+        step = ge / (curv * (1.0 + lam) + 1e-300)
+        st = np.clip(s + step, lo, hi)
+        trial = evaluate(st)
+        better = trial[0] < cost
+        moved = np.where(better, np.abs(st - s), 0.0)
+        s = np.where(better, st, s)
+        cur = np.where(better, trial, cur)
+        lam = np.where(better, lam / 3.0, np.minimum(lam * 10.0, 1e12))
+        if np.all((moved < 1e-9) & ((lam >= 1e12) | (np.abs(step) < 1e-9) | better)):
+            break
+    return s, cur[0], cur[2]
+
+
+def _segment_brackets(
+    net: RoadNetwork, road: IntArray, s: FloatArray, step_m: float
+) -> tuple[IntArray, IntArray, FloatArray, FloatArray]:
+    """Split ``[s - step, s + step]`` at the road's vertices: (row, segment, lo, hi)."""
+    length = net.lengths_m[road]
+    lo = np.maximum(s - step_m, 0.0)
+    hi = np.minimum(s + step_m, length)
+    first = net.road_first_seg[road]
+    last = first + net.road_n_seg[road] - 1
+    seg_lo = net.segment_at(road, lo)
+    seg_hi = np.maximum(seg_lo, net.segment_at(road, hi))
+    seg_hi = np.where(
+        (seg_hi > first) & (net.seg_s0[seg_hi] >= hi) & (seg_hi > seg_lo), seg_hi - 1, seg_hi
+    )
+    count = seg_hi - seg_lo + 1
+    row = np.repeat(np.arange(road.size, dtype=np.intp), count)
+    start = np.repeat(np.cumsum(count) - count, count)
+    seg = (seg_lo[row] + np.arange(row.size) - start).astype(np.intp)
+    seg = np.minimum(seg, last[row])
+    b_lo = np.maximum(lo[row], net.seg_s0[seg])
+    b_hi = np.minimum(hi[row], net.seg_s0[seg] + net.seg_len[seg])
+    return row, seg, b_lo, b_hi
+
+
+def road_ml_fix(
+    rssi: npt.ArrayLike,
+    anchors: npt.ArrayLike,
+    p0: npt.ArrayLike,
+    gamma: float,
+    sigma_db: float,
+    h_m: float,
+    network: RoadNetwork,
+    road_idx: npt.ArrayLike | None = None,
+    x0: npt.ArrayLike | None = None,
+    *,
+    candidates: tuple[npt.ArrayLike, npt.ArrayLike] | None = None,
+    candidate_m: float = 10.0,
+    window_m: float = 30.0,
+    step_m: float = 1.0,
+    iters: int = 10,
+    k_start: int = 4,
+    min_sensors: int = 2,
+) -> RoadFixes:
+    """Maximum-likelihood fixes constrained to a road: along-road coordinate and variance."""
+    hd = _compact(rssi, anchors, p0)
+    n = hd.n_used.shape[0]
+    if x0 is None:
+        start = wapm_fix(rssi, anchors, "linear", k_start)
+        p = np.where(start.ok[:, None], start.xy, 0.0)
+    else:
+        p = np.asarray(x0, dtype=float).reshape(n, 2)
+    if road_idx is None:
+        if candidates is None:
+            pt, rd = network.roads_near(p, candidate_m)
+        else:
+            pt = np.asarray(candidates[0], dtype=np.intp)
+            rd = np.asarray(candidates[1], dtype=np.intp)
+        missing = np.setdiff1d(np.arange(n, dtype=np.intp), pt)
+        if missing.size:
+            pt = np.concatenate([pt, missing])
+            rd = np.concatenate([rd, network.project(p[missing]).road_idx])
+    else:
+        pt = np.arange(n, dtype=np.intp)
+        rd = np.broadcast_to(np.asarray(road_idx, dtype=np.intp), (n,)).copy()
+    s0 = network.project_onto(rd, p[pt]).along_m
+    sub = hd.take(pt)
+    h2 = h_m * h_m
+    offsets = np.arange(-window_m, window_m + 0.5 * step_m, step_m)
+    s1, s2 = _road_grid(sub, network, rd, s0, gamma, h2, offsets)
+    # refine both grid minima, each bracket split at the vertices (the cost has a kink
+    # there and each segment may hold its own minimum); keep the lowest cost per report
+    pt = np.concatenate([pt, pt])
+    rd = np.concatenate([rd, rd])
+    row, seg, lo, hi = _segment_brackets(network, rd, np.concatenate([s1, s2]), step_m)
+    s_start = np.concatenate([s1, s2])[row]
+    pt, rd = pt[row], rd[row]
+    sub = hd.take(pt)
+    s = np.empty(pt.size)
+    cost = np.empty(pt.size)
+    info = np.empty(pt.size)
+    for blk in _blocks(pt.size, sub.ax.shape[0]):
+        s[blk], cost[blk], info[blk] = _road_refine(
+            sub.take(blk), network, seg[blk], s_start[blk], lo[blk], hi[blk], gamma, h2, iters
+        )
+    order = np.lexsort((rd, cost, pt))
+    first = np.ones(order.size, dtype=bool)
+    first[1:] = pt[order][1:] != pt[order][:-1]
+    pick = order[first]
+    road = rd[pick]
+    along = s[pick]
+    xy, tangent = network.point_at(road, along)
+    fisher = info[pick]
+    ok = (hd.n_used >= max(min_sensors, 1)) & (fisher > 0)
+    var = np.where(ok, sigma_db**2 / np.where(fisher > 0, fisher, 1.0), np.inf)
+    return RoadFixes(
+        road_idx=road.astype(np.intp),
+        along_m=along,
+        xy=xy,
+        tangent=tangent,
+        var_along=var,
+        cost=cost[pick],
+        ok=ok,
+        n_used=hd.n_used,
+    )
