@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import orjson
 import typer
@@ -89,7 +89,7 @@ def track(
     positioning: Annotated[str, typer.Option(help="ml | wapm | wapm-study | multilat")] = "ml",
     road: Annotated[str, typer.Option(help="none | project | road-ml")] = "road-ml",
     motion: Annotated[str, typer.Option(help="raw | cv | ct | imm | kf1d")] = "kf1d",
-    strongest: Annotated[Optional[int], typer.Option(help="Use the k strongest readings")] = None,
+    strongest: Annotated[int | None, typer.Option(help="Use the k strongest readings")] = None,
     batch_ms: Annotated[int, typer.Option(help="Reports within this window form a batch")] = 50,
 ) -> None:
     """Track vehicles offline: the same code the tracking service runs."""

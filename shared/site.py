@@ -231,8 +231,15 @@ class Site:
             Sensor(s.id, s.spot, s.zone, s.lat, s.lon, s.x_m, s.y_m, None) for s in self.sensors
         )
         return Site(
-            self.id, self.name, channel, self.frame, sensors, self.roads, self.zones,
-            self.panels, self.raw,
+            self.id,
+            self.name,
+            channel,
+            self.frame,
+            sensors,
+            self.roads,
+            self.zones,
+            self.panels,
+            self.raw,
         )
 
 
@@ -252,7 +259,9 @@ def _err(exc: ValidationError, prefix: str) -> SiteError:
 def _coords(geom: dict[str, Any], kind: str, where: str) -> FloatArray:
     gtype = geom.get("type")
     if gtype != _GEOMETRY[kind]:
-        raise SiteError(f"{where}: geometry.type: a {kind} must be a {_GEOMETRY[kind]}, not {gtype}")
+        raise SiteError(
+            f"{where}: geometry.type: a {kind} must be a {_GEOMETRY[kind]}, not {gtype}"
+        )
     try:
         raw = geom["coordinates"]
         if kind == "zone":
@@ -317,11 +326,22 @@ def parse_site(doc: Any) -> Site:
         xy.setflags(write=False)
         if kind == "sensor":
             if p.spot in spots:
-                raise SiteError(f"{where}: properties.spot: spot {p.spot!r} already has sensor "
-                                f"{spots[p.spot]}")
+                raise SiteError(
+                    f"{where}: properties.spot: spot {p.spot!r} already has sensor {spots[p.spot]}"
+                )
             spots[p.spot] = p.id
-            sensors.append(Sensor(p.id, p.spot, p.zone, float(ll[0, 1]), float(ll[0, 0]),
-                                  float(x[0]), float(y[0]), p.p0_dbm))
+            sensors.append(
+                Sensor(
+                    p.id,
+                    p.spot,
+                    p.zone,
+                    float(ll[0, 1]),
+                    float(ll[0, 0]),
+                    float(x[0]),
+                    float(y[0]),
+                    p.p0_dbm,
+                )
+            )
         elif kind == "road":
             if np.any(np.linalg.norm(np.diff(xy, axis=0), axis=1) < 1e-6):
                 raise SiteError(f"{where}: geometry.coordinates: repeated road vertex")
@@ -333,9 +353,13 @@ def parse_site(doc: Any) -> Site:
     zone_ids = {z.id for z in zones}
     for i, feature in enumerate(features):
         props = feature["properties"]
-        refs = [props["zone"]] if props["kind"] == "sensor" else [
-            z["zone"] for z in props.get("zones", [])
-        ] if props["kind"] == "panel" else []
+        refs = (
+            [props["zone"]]
+            if props["kind"] == "sensor"
+            else [z["zone"] for z in props.get("zones", [])]
+            if props["kind"] == "panel"
+            else []
+        )
         for ref in refs:
             if ref not in zone_ids:
                 raise SiteError(f"{_where(i, feature)}: properties.zone: unknown zone {ref!r}")
@@ -343,8 +367,17 @@ def parse_site(doc: Any) -> Site:
         raise SiteError("features: a site needs at least one sensor")
     if not roads:
         raise SiteError("features: a site needs at least one road")
-    return Site(header.id, header.name, header.channel, frame, tuple(sensors), tuple(roads),
-                tuple(zones), tuple(panels), doc)
+    return Site(
+        header.id,
+        header.name,
+        header.channel,
+        frame,
+        tuple(sensors),
+        tuple(roads),
+        tuple(zones),
+        tuple(panels),
+        doc,
+    )
 
 
 def load_site(path: str | Path) -> Site:

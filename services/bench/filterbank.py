@@ -20,14 +20,14 @@ from services.tracking.filters import BatchedIMM, BatchedKF1D, IMMParams
 
 __all__ = [
     "BankRun",
+    "ct_grid",
+    "cv_grid",
+    "imm_grid",
+    "kf1d_grid",
     "rmse_of",
     "run_bank",
     "run_kf1d",
     "tune",
-    "imm_grid",
-    "cv_grid",
-    "ct_grid",
-    "kf1d_grid",
     "tune_kf1d",
 ]
 

@@ -205,7 +205,7 @@ def run(
         table.add_column("N", justify="right")
         table.add_column("filterpy us/step", justify="right")
         table.add_column("batched us/step", justify="right")
-        table.add_column("batched, scattered slots", justify="right")
+        table.add_column("scattered us/step", justify="right")
         table.add_column("ratio", justify="right")
         table.add_column("ref. steps", justify="right")
         table.add_column("max |dx| m", justify="right")

@@ -51,6 +51,7 @@ from shared.contracts import GroundTruth, RssiReport
 from shared.site import Site
 
 __all__ = [
+    "DEFAULT_SPEED_KMH",
     "DEFAULT_START_MS",
     "WINDOW_S",
     "Kind",
@@ -71,6 +72,7 @@ Kind = Literal["rssi", "truth"]
 
 DEFAULT_START_MS = 1_765_533_600_000  # 2025-12-12T10:00:00Z
 WINDOW_S = 60.0
+DEFAULT_SPEED_KMH = (5.0, 40.0)  # random_scenario's cruise speeds, uniform
 _SITE, _TRAJ, _RADIO, _CLOCK = 0, 1, 2, 3
 
 
@@ -192,18 +194,39 @@ def _windows(end_s: float) -> Iterator[tuple[int, int]]:
 
 @dataclass(frozen=True)
 class _Frame:
-    """One vehicle's reports in one window, readings already sorted strongest first."""
+    """One vehicle's reports in one window, readings sorted strongest first."""
 
     vehicle: Vehicle
     seq0: int
     t_ms: list[int]
     state: TrajectoryState
-    sensors: list[str]  # sensor id of each column
-    order: list[list[int]]  # per report, columns by decreasing RSSI
-    rssi: list[list[float]]  # per report, the RSSI in that order
+    sensors: IntArray  # (B, m) sensor index, by decreasing RSSI (the unheard last)
+    rssi: FloatArray  # (B, m) the RSSI in that order, NaN if unheard
     heard: list[int]  # per report, how many readings
 
-    def truth_lists(self) -> tuple[list[Any], ...]:
+    def rssi_payloads(self, start_ms: int, sensor_ids: Sequence[str]) -> list[dict[str, Any]]:
+        vid, sid = self.vehicle.vehicle_id, self.vehicle.station_id
+        out = []
+        for k, (t, h, cols, vals) in enumerate(
+            zip(self.t_ms, self.heard, self.sensors.tolist(), self.rssi.tolist(), strict=True)
+        ):
+            readings = [
+                {"sensor": sensor_ids[c], "rssi_dbm": v}
+                for c, v in zip(cols[:h], vals[:h], strict=True)
+            ]
+            out.append(
+                {
+                    "v": 1,
+                    "station": sid,
+                    "vehicle": vid,
+                    "seq": self.seq0 + k,
+                    "ts_ms": start_ms + t,
+                    "readings": readings,
+                }
+            )
+        return out
+
+    def truth_payloads(self, start_ms: int) -> list[dict[str, Any]]:
         st = self.state
         names = [None, *st.road_ids]
 
@@ -211,7 +234,8 @@ class _Frame:
             out: list[float] = (np.round(a, digits) + 0.0).tolist()  # + 0.0: no -0.0
             return out
 
-        return (
+        cols = zip(
+            self.t_ms,
             rounded(st.x_m, 4),
             rounded(st.y_m, 4),
             rounded(st.vx_mps, 4),
@@ -219,7 +243,24 @@ class _Frame:
             rounded(st.omega_radps, 6),
             rounded(st.along_m, 4),
             [names[k + 1] for k in st.road_index.tolist()],
+            strict=True,
         )
+        vid = self.vehicle.vehicle_id
+        return [
+            {
+                "v": 1,
+                "vehicle": vid,
+                "ts_ms": start_ms + t,
+                "x_m": x,
+                "y_m": y,
+                "vx_mps": vx,
+                "vy_mps": vy,
+                "omega_radps": om,
+                "road": road,
+                "along_m": None if road is None else al,
+            }
+            for t, x, y, vx, vy, om, al, road in cols
+        ]
 
 
 def _frames(scenario: Scenario) -> Iterator[list[_Frame]]:
@@ -228,7 +269,6 @@ def _frames(scenario: Scenario) -> Iterator[list[_Frame]]:
     runs = sorted(
         (_VehicleRun(scenario, v, radio) for v in scenario.vehicles), key=lambda r: r.vehicle.index
     )
-    sensor_ids = [s.id for s in scenario.site.sensors]
     for lo, hi in _windows(scenario.end_s):
         frames = []
         for run in runs:
@@ -243,9 +283,8 @@ def _frames(scenario: Scenario) -> Iterator[list[_Frame]]:
                     run.seq,
                     t_ms.tolist(),
                     st,
-                    [sensor_ids[i] for i in idx.tolist()],
-                    order.tolist(),
-                    np.take_along_axis(rssi, order, axis=1).tolist(),
+                    idx[order],
+                    np.take_along_axis(rssi, order, axis=1),
                     np.sum(~np.isnan(rssi), axis=1).tolist(),
                 )
             )
@@ -258,130 +297,82 @@ def simulate_payloads(scenario: Scenario) -> Iterator[tuple[int, Kind, dict[str,
 
     The messages of ``simulate``, unvalidated (``simulate`` validates each one).
     """
-    start = scenario.start_ms
+    ids = [s.id for s in scenario.site.sensors]
     for frames in _frames(scenario):
         batch: list[tuple[int, int, Kind, dict[str, Any]]] = []
         for f in frames:
-            vid, sid, n = f.vehicle.vehicle_id, f.vehicle.station_id, f.vehicle.index
-            x, y, vx, vy, om, al, roads = f.truth_lists()
-            for k, t in enumerate(f.t_ms):
-                h, ids, row = f.heard[k], f.order[k], f.rssi[k]
-                readings = [{"sensor": f.sensors[ids[j]], "rssi_dbm": row[j]} for j in range(h)]
-                ts = start + t
-                batch.append(
-                    (
-                        t,
-                        n,
-                        "rssi",
-                        {
-                            "v": 1,
-                            "station": sid,
-                            "vehicle": vid,
-                            "seq": f.seq0 + k,
-                            "ts_ms": ts,
-                            "readings": readings,
-                        },
-                    )
-                )
-                batch.append(
-                    (
-                        t,
-                        n,
-                        "truth",
-                        {
-                            "v": 1,
-                            "vehicle": vid,
-                            "ts_ms": ts,
-                            "x_m": x[k],
-                            "y_m": y[k],
-                            "vx_mps": vx[k],
-                            "vy_mps": vy[k],
-                            "omega_radps": om[k],
-                            "road": roads[k],
-                            "along_m": None if roads[k] is None else al[k],
-                        },
-                    )
-                )
+            n = f.vehicle.index
+            for t, rep, truth in zip(
+                f.t_ms,
+                f.rssi_payloads(scenario.start_ms, ids),
+                f.truth_payloads(scenario.start_ms),
+                strict=True,
+            ):
+                batch.append((t, n, "rssi", rep))
+                batch.append((t, n, "truth", truth))
         batch.sort(key=lambda r: (r[0], r[1]))  # stable: rssi stays before its truth
         for t, _, kind, payload in batch:
             yield t, kind, payload
 
 
-class _JsonNumbers(dict[float, bytes]):
-    """orjson's encoding of each float, computed once per distinct value."""
+_Q_BITS = 20  # reading cache key: sensor index << 20 | (RSSI / resolution + 2^19)
 
-    def __missing__(self, key: float) -> bytes:
-        if len(self) >= 1 << 16:  # unquantized RSSI: keep memory bounded
+
+class _ReadingJson(dict[int, bytes]):
+    """The JSON of each (sensor, quantized RSSI) reading, computed once."""
+
+    def __init__(self, sensor_ids: Sequence[str], resolution_db: float) -> None:
+        super().__init__()
+        self._ids, self._res = sensor_ids, resolution_db
+
+    def __missing__(self, key: int) -> bytes:
+        if len(self) >= 1 << 18:  # many sensors: keep memory bounded
             self.clear()
-        b = self[key] = orjson.dumps(key)
+        sensor, q = key >> _Q_BITS, (key & ((1 << _Q_BITS) - 1)) - (1 << (_Q_BITS - 1))
+        b = self[key] = orjson.dumps({"sensor": self._ids[sensor], "rssi_dbm": q * self._res})
         return b
 
 
 def simulate_json(scenario: Scenario) -> Iterator[tuple[int, Kind, bytes]]:
     """``(t_ms, kind, payload JSON)``: the bytes ``orjson`` writes for ``simulate_payloads``.
 
-    The fast path for trace files: readings are encoded from cached fragments instead of
-    building one dict per reading.
+    The fast path for trace files: each distinct (sensor, quantized RSSI) reading is
+    encoded once, instead of one dict per reading.
     """
-    start = scenario.start_ms
-    frag: dict[str, bytes] = {}
-    num = _JsonNumbers()
+    ids = [s.id for s in scenario.site.sensors]
+    res = scenario.radio.resolution_db
+    cache = _ReadingJson(ids, res)
     dumps = orjson.dumps
     for frames in _frames(scenario):
         batch: list[tuple[int, int, Kind, bytes]] = []
         for f in frames:
-            vid, n = f.vehicle.vehicle_id, f.vehicle.index
-            head = (
-                b'{"v":1,"station":'
-                + dumps(f.vehicle.station_id)
-                + b',"vehicle":'
-                + dumps(vid)
-                + b',"seq":'
-            )
-            cols = []
-            for sensor in f.sensors:
-                b = frag.get(sensor)
-                if b is None:
-                    b = frag[sensor] = b'{"sensor":' + dumps(sensor) + b',"rssi_dbm":'
-                cols.append(b)
-            x, y, vx, vy, om, al, roads = f.truth_lists()
-            for k, t in enumerate(f.t_ms):
-                h = f.heard[k]
-                parts = [
-                    cols[i] + num[v] + b"}"
-                    for i, v in zip(f.order[k][:h], f.rssi[k][:h], strict=True)
+            n = f.vehicle.index
+            truths = f.truth_payloads(scenario.start_ms)
+            if res <= 0:  # unquantized: no cache
+                reps = [dumps(p) for p in f.rssi_payloads(scenario.start_ms, ids)]
+            else:
+                q = np.round(np.nan_to_num(f.rssi) / res).astype(np.int64)
+                keys = ((f.sensors << _Q_BITS) + (q + (1 << (_Q_BITS - 1)))).tolist()
+                head = (
+                    b'{"v":1,"station":'
+                    + dumps(f.vehicle.station_id)
+                    + b',"vehicle":'
+                    + dumps(f.vehicle.vehicle_id)
+                    + b',"seq":'
+                )
+                reps = [
+                    b'%s%d,"ts_ms":%d,"readings":[%s]}'
+                    % (
+                        head,
+                        f.seq0 + k,
+                        scenario.start_ms + t,
+                        b",".join([cache[x] for x in keys[k][:h]]),
+                    )
+                    for k, (t, h) in enumerate(zip(f.t_ms, f.heard, strict=True))
                 ]
-                ts = start + t
-                batch.append(
-                    (
-                        t,
-                        n,
-                        "rssi",
-                        b'%s%d,"ts_ms":%d,"readings":[%s]}'
-                        % (head, f.seq0 + k, ts, b",".join(parts)),
-                    )
-                )
-                batch.append(
-                    (
-                        t,
-                        n,
-                        "truth",
-                        dumps(
-                            {
-                                "v": 1,
-                                "vehicle": vid,
-                                "ts_ms": ts,
-                                "x_m": x[k],
-                                "y_m": y[k],
-                                "vx_mps": vx[k],
-                                "vy_mps": vy[k],
-                                "omega_radps": om[k],
-                                "road": roads[k],
-                                "along_m": None if roads[k] is None else al[k],
-                            }
-                        ),
-                    )
-                )
+            for t, rep, truth in zip(f.t_ms, reps, truths, strict=True):
+                batch.append((t, n, "rssi", rep))
+                batch.append((t, n, "truth", dumps(truth)))
         batch.sort(key=lambda r: (r[0], r[1]))
         for t, _, kind, payload in batch:
             yield t, kind, payload
@@ -473,7 +464,7 @@ def random_scenario(
     seed: int,
     channel: RadioChannel | None = None,
     *,
-    speed_kmh: tuple[float, float] = (5.0, 40.0),
+    speed_kmh: tuple[float, float] = DEFAULT_SPEED_KMH,
     speed_choices_kmh: Sequence[float] | None = None,
     stop_rate_per_km: float = 1.0,
     dwell_s: tuple[float, float] = (5.0, 30.0),

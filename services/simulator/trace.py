@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from types import TracebackType
@@ -32,7 +32,12 @@ import orjson
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from services.simulator.channel import RadioChannel
-from services.simulator.scenario import DEFAULT_START_MS, random_scenario, simulate_json
+from services.simulator.scenario import (
+    DEFAULT_SPEED_KMH,
+    DEFAULT_START_MS,
+    random_scenario,
+    simulate_json,
+)
 from shared.contracts import GroundTruth, OccupancyReport, RssiReport
 from shared.site import load_site
 
@@ -278,15 +283,25 @@ def simulate_to_trace(
     channel: RadioChannel | None = None,
     start_ms: int = DEFAULT_START_MS,
     created: datetime | str | None = None,
+    speed_choices_kmh: Sequence[float] | None = None,
 ) -> dict[str, Any]:
     """Simulate ``random_scenario(site, vehicles, duration_s, seed)`` into a trace file.
 
-    ``progress_callback(t_s)`` gets the simulated seconds written so far. Returns a
-    summary: counts, file size and wall time.
+    ``progress_callback(t_s)`` gets the simulated seconds written so far. Speeds are
+    uniform in 5-40 km/h unless ``speed_choices_kmh`` (e.g. the field's 10 and 20 km/h).
+    Returns a summary: counts, file size and wall time.
     """
     t_wall = time.perf_counter()
     site = load_site(site_path)
-    scenario = random_scenario(site, vehicles, duration_s, seed, channel, start_ms=start_ms)
+    scenario = random_scenario(
+        site,
+        vehicles,
+        duration_s,
+        seed,
+        channel,
+        start_ms=start_ms,
+        speed_choices_kmh=speed_choices_kmh,
+    )
     radio = scenario.radio
     header = make_header(
         site.id,
@@ -300,6 +315,11 @@ def simulate_to_trace(
             "seed": seed,
             "report_period_s": scenario.report_period_s,
             "jitter_s": scenario.jitter_s,
+            "speed_kmh": (
+                {"choices": list(speed_choices_kmh)}
+                if speed_choices_kmh
+                else {"uniform": list(DEFAULT_SPEED_KMH)}
+            ),
             "channel": radio.as_dict(),
         },
         created,

@@ -42,6 +42,7 @@ outgoing road from it, so ``along_m`` stays continuous and monotone on each road
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import itertools
 import math
 from collections.abc import Sequence
@@ -129,6 +130,11 @@ class Segment:
     road: str | None = None
     along0_m: float = math.nan
     along_rate: float = 0.0  # d(along_m) / d(path distance); signed, 0 when off-road
+    spin_radps: float = 0.0  # heading rate while standing still (a turnaround)
+
+    def __post_init__(self) -> None:
+        if self.spin_radps and (self.speed0_mps or self.accel_mps2):
+            raise ValueError("only a standing vehicle can spin")
 
     @property
     def length_m(self) -> float:
@@ -213,6 +219,7 @@ class Trajectory:
         self._road = np.array([-1 if s.road is None else lut[s.road] for s in segs], dtype=np.int64)
         self._along0 = np.array([s.along0_m for s in segs])
         self._rate = np.array([s.along_rate for s in segs])
+        self._spin = np.array([s.spin_radps for s in segs])
         lengths = np.array([s.length_m for s in segs])
         self._cum0 = np.concatenate([[0.0], np.cumsum(lengths)[:-1]])
         self.length_m = float(lengths.sum())
@@ -246,6 +253,8 @@ class Trajectory:
         s = tau * (v0 + 0.5 * a * tau)
         v = np.maximum(v0 + a * tau, 0.0)
         x, y, h = _advance(self._x0[k], self._y0[k], self._h0[k], kap, s)
+        spin = self._spin[k]
+        h = h + spin * tau
         road = self._road[k]
         along = np.where(road >= 0, self._along0[k] + self._rate[k] * s, np.nan)
         c, sn = np.cos(h), np.sin(h)
@@ -257,7 +266,7 @@ class Trajectory:
             vx_mps=(v * c).reshape(shp),
             vy_mps=(v * sn).reshape(shp),
             heading_rad=_wrap(h).reshape(shp),
-            omega_radps=(kap * v).reshape(shp),
+            omega_radps=(kap * v + spin).reshape(shp),
             speed_mps=v.reshape(shp),
             accel_mps2=a.reshape(shp),
             distance_m=(self._cum0[k] + s).reshape(shp),
@@ -269,24 +278,7 @@ class Trajectory:
 
     def shifted(self, dt_s: float) -> Trajectory:
         """The same motion ``dt_s`` seconds later."""
-        return Trajectory(
-            [
-                Segment(
-                    s.t0_s + dt_s,
-                    s.duration_s,
-                    s.x0_m,
-                    s.y0_m,
-                    s.heading0_rad,
-                    s.speed0_mps,
-                    s.accel_mps2,
-                    s.curvature_1pm,
-                    s.road,
-                    s.along0_m,
-                    s.along_rate,
-                )
-                for s in self.segments
-            ]
-        )
+        return Trajectory([dataclasses.replace(s, t0_s=s.t0_s + dt_s) for s in self.segments])
 
 
 class TrajectoryBuilder:
@@ -544,7 +536,9 @@ def random_route(
 
     It starts at a uniformly random point of the network (or on ``start``), in a random
     allowed direction, and at every junction takes one of the traversals leaving it at
-    random, never straight back along the road it came by. At a dead end it stops early.
+    random, never straight back along the road it came by, except at a dead end of a
+    two-way road, where it turns round (``route_trajectory`` stops and turns on the spot).
+    A one-way dead end ends the route early.
     """
     if start is None:
         lengths = graph.lengths_m
@@ -559,7 +553,9 @@ def random_route(
         node = int(graph.road_nodes[last.road, 1 if last.forward else 0])
         options = [o for o in graph.out_edges[node] if o[0] != last.road]
         if not options:
-            break
+            options = [o for o in graph.out_edges[node] if o[0] == last.road]
+            if not options:
+                break
         road, forward = options[int(rng.integers(len(options)))]
         length = graph.length_m(road)
         legs.append(RouteLeg(road, 0.0 if forward else length, length if forward else 0.0))
@@ -650,72 +646,96 @@ def _route_polyline(
     )
 
 
+def _path_pieces(
+    pts: FloatArray,
+    e_road: IntArray,
+    e_along: FloatArray,
+    e_sign: FloatArray,
+    speed_mps: float,
+    lat_accel_mps2: float,
+    r_des: float,
+) -> list[_Piece]:
+    """Lines and fillet arcs (each arc in two halves, one per road) of a polyline."""
+    vec = np.diff(pts, axis=0)
+    length = np.linalg.norm(vec, axis=1)
+    unit = vec / length[:, None]
+    n_e = len(length)
+    tl = [0.0] * (n_e + 1)  # tangent length at each vertex (0 at the ends)
+    radius = [math.inf] * (n_e + 1)
+    theta = [0.0] * (n_e + 1)
+    for v in range(1, n_e):
+        u1, u2 = unit[v - 1], unit[v]
+        th = math.atan2(u1[0] * u2[1] - u1[1] * u2[0], float(u1 @ u2))
+        if abs(th) < 1e-9:
+            continue
+        avail = min(
+            length[v - 1] * (1.0 if v == 1 else 0.5), length[v] * (1.0 if v == n_e - 1 else 0.5)
+        )
+        t_half = math.tan(abs(th) / 2.0)
+        r = min(r_des, float(avail) / t_half)
+        theta[v], radius[v], tl[v] = th, r, r * t_half
+    len_ = length.tolist()
+    pieces: list[_Piece] = []
+    for e in range(n_e):
+        road, a0, sg = int(e_road[e]), float(e_along[e]), float(e_sign[e])
+        if e > 0 and tl[e] > 0:  # the fillet at vertex e, second half on this edge's road
+            prev = pieces[-1]
+            xm, ym, hm = prev.at(prev.length)
+            half = radius[e] * abs(theta[e]) / 2.0
+            pieces.append(
+                _Piece(xm, ym, hm, half, prev.kappa, road, a0, sg * tl[e] / half, prev.vmax)
+            )
+        lin = len_[e] - tl[e] - tl[e + 1]
+        x0, y0 = (pts[e] + unit[e] * tl[e]).tolist()
+        h = math.atan2(unit[e][1], unit[e][0])
+        if lin > _EPS_S:
+            pieces.append(_Piece(x0, y0, h, lin, 0.0, road, a0 + sg * tl[e], sg, speed_mps))
+        if e < n_e - 1 and tl[e + 1] > 0:  # first half of the next fillet, on this road
+            v = e + 1
+            half = radius[v] * abs(theta[v]) / 2.0
+            xs, ys = (pts[v] - unit[e] * tl[v]).tolist()
+            vmax = math.sqrt(lat_accel_mps2 * radius[v])
+            vmax = speed_mps if vmax >= speed_mps * (1 - 1e-9) else vmax
+            kappa = math.copysign(1.0 / radius[v], theta[v])
+            along0 = a0 + sg * (len_[e] - tl[v])
+            pieces.append(_Piece(xs, ys, h, half, kappa, road, along0, sg * tl[v] / half, vmax))
+    return pieces
+
+
 def _route_pieces(
     graph: RoadGraph,
     legs: Sequence[RouteLeg],
     speed_mps: float,
     lat_accel_mps2: float,
     corner_radius_m: float | None,
-) -> list[_Piece]:
-    """Lines and fillet arcs (each arc in two halves, one per road) of a route."""
+) -> tuple[list[_Piece], list[int]]:
+    """The pieces of a route, and the pieces that start after a turnaround.
+
+    Where the route doubles back (a U-turn at a dead end, deflection near 180 degrees) the
+    polyline is cut: the vehicle stops there and turns on the spot.
+    """
     pts, e_road, e_along, e_sign = _route_polyline(graph, legs)
-    vec = np.diff(pts, axis=0)
-    length = np.linalg.norm(vec, axis=1)
-    unit = vec / length[:, None]
-    n_e = len(length)
-    tl = np.zeros(n_e + 1)  # tangent length at each vertex (0 at the ends)
-    radius = np.full(n_e + 1, np.inf)
-    theta = np.zeros(n_e + 1)
+    unit = np.diff(pts, axis=0)
+    unit /= np.linalg.norm(unit, axis=1)[:, None]
+    dots = np.einsum("ij,ij->i", unit[:-1], unit[1:])
+    cuts = (np.flatnonzero(dots < math.cos(math.pi - 1e-3)) + 1).tolist()  # vertex indices
     r_des = corner_radius_m if corner_radius_m is not None else speed_mps**2 / lat_accel_mps2
-    for v in range(1, n_e):
-        u1, u2 = unit[v - 1], unit[v]
-        th = math.atan2(u1[0] * u2[1] - u1[1] * u2[0], float(u1 @ u2))
-        if abs(th) < 1e-9:
-            continue
-        if abs(th) > math.pi - 1e-3:
-            raise ValueError(f"the route reverses at {pts[v].round(2).tolist()}")
-        avail = min(
-            length[v - 1] * (1.0 if v == 1 else 0.5), length[v] * (1.0 if v == n_e - 1 else 0.5)
-        )
-        t_half = math.tan(abs(th) / 2.0)
-        r = min(r_des, avail / t_half)
-        theta[v], radius[v], tl[v] = th, r, r * t_half
-    tl_, rad_, th_, len_ = tl.tolist(), radius.tolist(), theta.tolist(), length.tolist()
     pieces: list[_Piece] = []
-    for e in range(n_e):
-        road, a0, sg = int(e_road[e]), float(e_along[e]), float(e_sign[e])
-        if e > 0 and tl_[e] > 0:  # the fillet at vertex e, second half on this edge's road
-            prev = pieces[-1]
-            xm, ym, hm = prev.at(prev.length)
-            half = rad_[e] * abs(th_[e]) / 2.0
-            pieces.append(
-                _Piece(xm, ym, hm, half, prev.kappa, road, a0, sg * tl_[e] / half, prev.vmax)
-            )
-        lin = len_[e] - tl_[e] - tl_[e + 1]
-        x0, y0 = (pts[e] + unit[e] * tl_[e]).tolist()
-        h = math.atan2(unit[e][1], unit[e][0])
-        if lin > _EPS_S:
-            pieces.append(_Piece(x0, y0, h, lin, 0.0, road, a0 + sg * tl_[e], sg, speed_mps))
-        if e < n_e - 1 and tl_[e + 1] > 0:  # first half of the next fillet, on this road
-            v = e + 1
-            half = rad_[v] * abs(th_[v]) / 2.0
-            xs, ys = (pts[v] - unit[e] * tl_[v]).tolist()
-            vmax = math.sqrt(lat_accel_mps2 * rad_[v])
-            vmax = speed_mps if vmax >= speed_mps * (1 - 1e-9) else vmax
-            pieces.append(
-                _Piece(
-                    xs,
-                    ys,
-                    h,
-                    half,
-                    math.copysign(1.0 / rad_[v], th_[v]),
-                    road,
-                    a0 + sg * (len_[e] - tl_[v]),
-                    sg * tl_[v] / half,
-                    vmax,
-                )
-            )
-    return pieces
+    turnarounds: list[int] = []
+    bounds = [0, *cuts, len(pts) - 1]
+    for lo, hi in itertools.pairwise(bounds):
+        if lo:
+            turnarounds.append(len(pieces))
+        pieces += _path_pieces(
+            pts[lo : hi + 1],
+            e_road[lo:hi],
+            e_along[lo:hi],
+            e_sign[lo:hi],
+            speed_mps,
+            lat_accel_mps2,
+            r_des,
+        )
+    return pieces, turnarounds
 
 
 def route_trajectory(
@@ -731,6 +751,7 @@ def route_trajectory(
     accel_mps2: float = 1.5,
     decel_mps2: float = 2.0,
     stops: Sequence[tuple[float, float]] = (),
+    turnaround_s: float = 8.0,
 ) -> Trajectory:
     """A smooth drive along a route at cruise ``speed_mps``.
 
@@ -738,19 +759,28 @@ def route_trajectory(
     see the module docstring); the vehicle slows for arcs too tight for its speed. It
     starts at ``start_speed_mps`` and ends at ``end_speed_mps`` (default: the cruise
     speed). ``stops`` are ``(distance along the route in m, dwell in s)``: the vehicle
-    brakes to a halt there and waits.
+    brakes to a halt there and waits. Where the route doubles back on itself (a U-turn at
+    a dead end) the vehicle halts and turns round on the spot in ``turnaround_s``, its
+    heading turning at a constant rate (counter-clockwise).
     """
     if speed_mps <= 0 or lat_accel_mps2 <= 0 or accel_mps2 <= 0 or decel_mps2 <= 0:
         raise ValueError("speed and acceleration limits must be positive")
-    pieces = _route_pieces(graph, legs, speed_mps, lat_accel_mps2, corner_radius_m)
-    # split at the stops; dwell[j] is the wait at the start of piece j (j == N: the end)
-    starts = np.concatenate([[0.0], np.cumsum([p.length for p in pieces])])
-    total = float(starts[-1])
-    cuts: dict[int, float] = {}
+    if turnaround_s <= 0:
+        raise ValueError("turnaround_s must be positive")
+    pieces, turnarounds = _route_pieces(graph, legs, speed_mps, lat_accel_mps2, corner_radius_m)
+    # waits at the start of piece j (j == N: at the end); spins where the route turns round
+    waits: dict[int, float] = dict.fromkeys(turnarounds, 0.0)
+    spins: dict[int, tuple[float, float]] = {}  # (heading on arrival, turn)
+    for j in turnarounds:
+        h_in = pieces[j - 1].at(pieces[j - 1].length)[2]
+        turn = (pieces[j].h0 - h_in + math.pi) % (2 * math.pi) - math.pi
+        spins[j] = (h_in, math.pi if abs(turn) > math.pi - 1e-3 else turn)
+        waits[j] = turnaround_s
+    total = sum(p.length for p in pieces)
     for s_stop, dwell in sorted(stops):
-        s = float(np.clip(s_stop, 0.0, total))
         if dwell < 0:
             raise ValueError("a stop's dwell must be >= 0")
+        s = min(max(float(s_stop), 0.0), total)
         starts = np.concatenate([[0.0], np.cumsum([p.length for p in pieces])])
         j = int(np.clip(np.searchsorted(starts, s, side="right") - 1, 0, len(pieces) - 1))
         off = s - float(starts[j])
@@ -761,9 +791,10 @@ def route_trajectory(
         else:
             head, tail = pieces[j].split(off)
             pieces[j : j + 1] = [head, tail]
-            cuts = {(k + 1 if k > j else k): w for k, w in cuts.items()}
+            waits = {(k + 1 if k > j else k): w for k, w in waits.items()}
+            spins = {(k + 1 if k > j else k): w for k, w in spins.items()}
             key = j + 1
-        cuts[key] = cuts.get(key, 0.0) + float(dwell)
+        waits[key] = waits.get(key, 0.0) + float(dwell)
     n = len(pieces)
     vmax = np.array([p.vmax for p in pieces])
     lengths = np.array([p.length for p in pieces])
@@ -771,7 +802,7 @@ def route_trajectory(
     u[1:n] = np.minimum(vmax[:-1], vmax[1:])
     u[0] = min(speed_mps if start_speed_mps is None else start_speed_mps, vmax[0])
     u[n] = min(speed_mps if end_speed_mps is None else end_speed_mps, vmax[-1])
-    for j in cuts:
+    for j in waits:
         u[j] = 0.0
     for j in range(1, n + 1):
         u[j] = min(u[j], math.sqrt(u[j - 1] ** 2 + 2 * accel_mps2 * lengths[j - 1]))
@@ -781,29 +812,19 @@ def route_trajectory(
     t = t0_s
     names = graph.road_ids
 
-    def dwell_at(p: _Piece, s: float, wait: float) -> None:
+    def wait_at(p: _Piece, s: float, wait: float, spin: tuple[float, float] | None) -> None:
         nonlocal t
         x, y, h = p.at(s)
-        segs.append(
-            Segment(
-                t,
-                wait,
-                x,
-                y,
-                h,
-                0.0,
-                0.0,
-                p.kappa,
-                names[p.road],
-                float(p.along0 + p.rate * s),
-                0.0,
-            )
-        )
+        rate = 0.0
+        if spin is not None:  # turn round from the heading of arrival to the way out
+            h, rate = spin[0], spin[1] / wait
+        along = float(p.along0 + p.rate * s)
+        segs.append(Segment(t, wait, x, y, h, 0.0, 0.0, p.kappa, names[p.road], along, 0.0, rate))
         t += wait
 
     for j, p in enumerate(pieces):
-        if cuts.get(j, 0.0) > 0:
-            dwell_at(p, 0.0, cuts[j])
+        if waits.get(j, 0.0) > 0:
+            wait_at(p, 0.0, waits[j], spins.get(j))
         u0, u1, L, a, d = u[j], u[j + 1], p.length, accel_mps2, decel_mps2
         vp = math.sqrt(max(0.0, (2 * a * d * L + d * u0**2 + a * u1**2) / (a + d)))
         vp = max(min(p.vmax, vp), u0, u1)
@@ -819,25 +840,16 @@ def route_trajectory(
             if dur <= _EPS_T:
                 continue
             x, y, h = p.at(s)
+            along = p.along0 + p.rate * s
             segs.append(
                 Segment(
-                    t,
-                    float(dur),
-                    x,
-                    y,
-                    h,
-                    float(v0),
-                    acc,
-                    p.kappa,
-                    names[p.road],
-                    p.along0 + p.rate * s,
-                    p.rate,
+                    t, float(dur), x, y, h, float(v0), acc, p.kappa, names[p.road], along, p.rate
                 )
             )
             t += dur
             s += dist
-    if cuts.get(n, 0.0) > 0:
-        dwell_at(pieces[-1], pieces[-1].length, cuts[n])
+    if waits.get(n, 0.0) > 0:
+        wait_at(pieces[-1], pieces[-1].length, waits[n], None)
     return Trajectory(segs)
 
 

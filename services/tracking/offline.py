@@ -13,12 +13,12 @@ from collections import Counter
 from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, cast, get_args
 
 import numpy as np
 import orjson
 
-from services.tracking.tracker import Tracker, TrackerConfig
+from services.tracking.tracker import Motion, Positioning, RoadMode, Tracker, TrackerConfig
 from shared.contracts import ContractError, GroundTruth, RssiReport, decode, encode
 from shared.site import Site
 
@@ -32,7 +32,7 @@ class OfflineError(RuntimeError):
 
 
 class ErrorSink(Protocol):
-    def print(self, *objects: Any) -> None: ...
+    def print(self, *objects: Any, **options: Any) -> None: ...
 
 
 def iter_reports(
@@ -61,11 +61,21 @@ def iter_reports(
             except orjson.JSONDecodeError as exc:
                 refused["malformed_json"] += 1
                 if errors is not None:
-                    errors.print(f"{path}:{lineno}: malformed_json: {exc}", markup=False)
+                    errors.print(
+                        f"{path}:{lineno}: malformed_json: {exc}",
+                        markup=False,
+                        soft_wrap=True,
+                        highlight=False,
+                    )
             except ContractError as exc:
                 refused[exc.reason] += 1
                 if errors is not None:
-                    errors.print(f"{path}:{lineno}: {exc.reason}: {exc.detail}", markup=False)
+                    errors.print(
+                        f"{path}:{lineno}: {exc.reason}: {exc.detail}",
+                        markup=False,
+                        soft_wrap=True,
+                        highlight=False,
+                    )
 
 
 def track_file(
@@ -83,22 +93,23 @@ def track_file(
 ) -> dict[str, int]:
     """Track every report of ``reports`` and write one estimate per processed report."""
     base = config or TrackerConfig()
+    for value, allowed, what in (
+        (positioning, get_args(Positioning), "positioning"),
+        (road, get_args(RoadMode), "road mode"),
+        (motion, get_args(Motion), "motion model"),
+    ):
+        if value not in allowed:
+            raise OfflineError(f"unknown {what} {value!r}: one of {', '.join(allowed)}")
     try:
         cfg = replace(
             base,
-            positioning=positioning,
-            road=road,
-            motion=motion,  # type: ignore[arg-type]
+            positioning=cast(Positioning, positioning),
+            road=cast(RoadMode, road),
+            motion=cast(Motion, motion),
             strongest_k=strongest_k,
         )
     except ValueError as exc:
         raise OfflineError(str(exc)) from exc
-    if cfg.positioning not in ("ml", "wapm", "wapm-study", "multilat"):
-        raise OfflineError(f"unknown positioning {positioning!r}")
-    if cfg.road not in ("none", "project", "road-ml"):
-        raise OfflineError(f"unknown road mode {road!r}")
-    if cfg.motion not in ("raw", "cv", "ct", "imm", "kf1d"):
-        raise OfflineError(f"unknown motion model {motion!r}")
     tracker = Tracker(site, cfg)
     refused: Counter[str] = Counter()
     written = 0

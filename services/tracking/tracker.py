@@ -43,7 +43,7 @@ from services.tracking.localization import (
 from shared.contracts import RssiReport, TrackEstimate
 from shared.site import Channel, Site
 
-__all__ = ["TrackerConfig", "Tracker", "FixBatch"]
+__all__ = ["FixBatch", "Tracker", "TrackerConfig"]
 
 FloatArray = npt.NDArray[np.float64]
 Positioning = Literal["ml", "wapm", "wapm-study", "multilat"]
@@ -102,10 +102,23 @@ class Tracker:
         self.counters: Counter[str] = self.lifecycle.counters
         self.channel: Channel = site.channel
         self._p0 = np.array(site.sensor_p0_dbm, dtype=float)
-        self._imm = BatchedIMM(self.config.imm, capacity=256)
+        self._imm = BatchedIMM(self.imm_params, capacity=256)
         self._kf1d = BatchedKF1D(self.config.sigma_1d_mps2, capacity=256)
 
     # -- configuration -------------------------------------------------------------------
+
+    @property
+    def imm_params(self) -> IMMParams:
+        """The 2-D filter: the IMM, or one of its models alone for ``cv`` / ``ct``."""
+        p = self.config.imm
+        if self.config.motion in ("cv", "ct"):
+            return IMMParams.single(
+                self.config.motion,
+                sigma_cv_mps2=p.sigma_cv_mps2,
+                sigma_ct_mps2=p.sigma_ct_mps2,
+                sigma_omega_radps2=p.sigma_omega_radps2,
+            )
+        return p
 
     def set_channel(self, channel: Channel, p0_dbm: FloatArray | None = None) -> None:
         """Use another channel from now on (for example a self-calibrated one)."""
@@ -236,8 +249,8 @@ class Tracker:
         results: list[TrackEstimate | None] = [None] * len(reports)
         admitted: list[int] = []
         kinds: list[str] = []
-        for i, r in enumerate(reports):
-            a = self.lifecycle.admit(r.vehicle, r.ts_ms)
+        for i, rep in enumerate(reports):
+            a = self.lifecycle.admit(rep.vehicle, rep.ts_ms)
             if a != "out_of_order":
                 admitted.append(i)
                 kinds.append(a)
@@ -283,7 +296,7 @@ class Tracker:
     ) -> None:
         cfg = self.config
         k = len(rows)
-        for r, rep in zip(rows, reports, strict=True):
+        for rep in reports:
             old = self.lifecycle.tracks.get(rep.vehicle)
             if old is not None:
                 self._release(old)
@@ -441,7 +454,7 @@ class Tracker:
             pos = x5[:, [0, 2]]
             vel = x5[:, [1, 3]]
             cov = P5[:, [0, 2]][:, :, [0, 2]]
-            names = cfg.imm.models
+            names = self.imm_params.models
             probs = [{n: float(m[j]) for j, n in enumerate(names)} for m in mu]
             proj = self.network.project(pos)
             near = proj.distance_m <= cfg.road_snap_m

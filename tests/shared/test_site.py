@@ -55,7 +55,12 @@ def _index(doc: dict[str, Any], kind: str) -> int:
         ("sensor", "p0_dbm", "loud", r"sensor S01\): properties.p0_dbm"),
         ("sensor", "kind", "lamp", r"properties.kind: one of"),
         ("road", "oneway", "sometimes", r"road R1\): properties.oneway"),
-        ("panel", "zones", [{"zone": "Z1", "arrow": "up"}], r"panel P1\): properties.zones.0.arrow"),
+        (
+            "panel",
+            "zones",
+            [{"zone": "Z1", "arrow": "up"}],
+            r"panel P1\): properties.zones.0.arrow",
+        ),
         ("sensor", "colour", "red", r"sensor S01\): properties.colour: Extra inputs"),
     ],
 )

@@ -10,8 +10,14 @@ import pytest
 
 from services.simulator.channel import PathSampler, RadioChannel, RadioField, survey
 
-CLEAN = RadioChannel(fading="none", p_missing=0.0, p_outlier=0.0, threshold_dbm=-1e9,
-                     resolution_db=0.0, offset_sigma_db=0.0)
+CLEAN = RadioChannel(
+    fading="none",
+    p_missing=0.0,
+    p_outlier=0.0,
+    threshold_dbm=-1e9,
+    resolution_db=0.0,
+    offset_sigma_db=0.0,
+)
 
 
 def straight_path(n: int, step_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -23,8 +29,13 @@ def scattered_sensors(n: int, rng: np.random.Generator, half_m: float = 300.0) -
     return rng.uniform(-half_m, half_m, (n, 2))
 
 
-def drive(channel: RadioChannel, n_sensors: int = 200, n_steps: int = 2000,
-          step_m: float = 5.0, seed: int = 0) -> tuple[RadioField, np.ndarray, np.ndarray]:
+def drive(
+    channel: RadioChannel,
+    n_sensors: int = 200,
+    n_steps: int = 2000,
+    step_m: float = 5.0,
+    seed: int = 0,
+) -> tuple[RadioField, np.ndarray, np.ndarray]:
     """RSSI (n_steps, n_sensors) along a straight path, in blocks of 60 like a scenario."""
     rng = np.random.default_rng(seed)
     field = RadioField.draw(channel, scattered_sensors(n_sensors, rng), rng)
@@ -32,8 +43,8 @@ def drive(channel: RadioChannel, n_sensors: int = 200, n_steps: int = 2000,
     xy, dist = straight_path(n_steps, step_m)
     out = np.full((n_steps, n_sensors), np.nan)
     for a in range(0, n_steps, 60):
-        idx, rssi = sampler.sample(xy[a:a + 60], dist[a:a + 60])
-        out[a:a + 60, idx] = rssi
+        idx, rssi = sampler.sample(xy[a : a + 60], dist[a : a + 60])
+        out[a : a + 60, idx] = rssi
     return field, xy, out
 
 
@@ -46,7 +57,11 @@ def test_defaults_are_the_field_channel() -> None:
     c = RadioChannel()
     assert (c.p0_dbm, c.gamma, c.shadowing_db, c.shadowing_corr_m) == (-40.0, 2.7, 5.0, 5.0)
     assert (c.offset_sigma_db, c.p_missing, c.threshold_dbm, c.antenna_height_m) == (
-        2.0, 0.10, -95.0, 1.5)
+        2.0,
+        0.10,
+        -95.0,
+        1.5,
+    )
     assert c.fading == "rician" and c.fading_std_db < 1.5 and c.p_outlier < 0.01
 
 

@@ -86,13 +86,19 @@ def test_panels_point_the_right_way() -> None:
         here = np.array([p.x_m, p.y_m])
         node = nodes[np.argmin(np.linalg.norm(nodes - here, axis=1))]
         d = node - here  # 20 m ahead and 7 m to the left of the panel
-        heading = np.array([np.sign(d[0]), 0.0]) if abs(d[0]) > abs(d[1]) else np.array(
-            [0.0, np.sign(d[1])])
-        assert np.cross(heading, d) > 0  # the panel stands on the right-hand pavement
+        heading = (
+            np.array([np.sign(d[0]), 0.0])
+            if abs(d[0]) > abs(d[1])
+            else np.array([0.0, np.sign(d[1])])
+        )
+        assert heading[0] * d[1] - heading[1] * d[0] > 0  # on the right-hand pavement
         for line in p.zones:
             turn = {"left": 1, "straight": 0, "right": -1}[line.arrow]
-            out = np.array([[0, -1], [1, 0]]) @ heading if turn == 1 else (
-                np.array([[0, 1], [-1, 0]]) @ heading if turn == -1 else heading)
+            out = (
+                np.array([[0, -1], [1, 0]]) @ heading
+                if turn == 1
+                else (np.array([[0, 1], [-1, 0]]) @ heading if turn == -1 else heading)
+            )
             right = np.array([out[1], -out[0]])
             probes = np.array([node + 16 * out + 4.75 * right, node + 16 * out - 4.75 * right])
             assert inside(probes, zones[line.zone].xy).any(), (p.id, line)
@@ -106,8 +112,9 @@ def test_grid_options_and_limits(tmp_path: Path) -> None:
     assert len(site.roads) == 3 * 3 + 4 * 2
     path = write_site(doc, tmp_path / "g.geojson")
     assert load_site(path).sensor_xy == pytest.approx(site.sensor_xy)
-    assert generate_grid(2, 2, seed=3, block_jitter=0.2) == generate_grid(2, 2, seed=3,
-                                                                           block_jitter=0.2)
+    assert generate_grid(2, 2, seed=3, block_jitter=0.2) == generate_grid(
+        2, 2, seed=3, block_jitter=0.2
+    )
     with pytest.raises(ValueError, match="too many spots"):
         generate_grid(1, 1, spots_per_block=200)
 

@@ -69,8 +69,9 @@ def test_adding_a_vehicle_changes_nothing_for_the_others() -> None:
     assert two["car-1"] == three["car-1"]
 
 
-def test_json_fast_path_is_byte_identical_to_orjson_of_the_payloads() -> None:
-    s = random_scenario(city(), 5, 70, seed=2)
+@pytest.mark.parametrize("resolution_db", [0.5, 0.1, 0.0])
+def test_json_fast_path_is_byte_identical_to_orjson_of_the_payloads(resolution_db: float) -> None:
+    s = random_scenario(city(), 5, 70, seed=2, channel=RadioChannel(resolution_db=resolution_db))
     slow = [(t, k, orjson.dumps(p)) for t, k, p in simulate_payloads(s)]
     assert slow == list(simulate_json(s))
 
@@ -176,6 +177,6 @@ def test_city_scenario_speeds_stops_and_routes() -> None:
         stopped += any(seg.speed0_mps == 0 and seg.accel_mps2 == 0 for seg in tr.segments)
         starts.append(tr.t_start_s)
         assert tr.t_end_s >= 200 or tr.t_end_s - tr.t_start_s > 60
-    assert 5 / 3.6 - 1e-9 <= min(vmax) and max(vmax) <= 40 / 3.6 + 1e-9
+    assert min(vmax) >= 5 / 3.6 - 1e-9 and max(vmax) <= 40 / 3.6 + 1e-9
     assert stopped >= 5
-    assert 0 <= min(starts) and max(starts) <= 40 and len(set(starts)) == 30
+    assert min(starts) >= 0 and max(starts) <= 40 and len(set(starts)) == 30

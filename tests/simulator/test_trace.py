@@ -48,7 +48,9 @@ def test_simulate_to_trace_is_byte_reproducible(tmp_path: Path) -> None:
     assert a.read_bytes() == b.read_bytes()
     assert a.read_bytes() != c.read_bytes()
     assert seen[-1] == 60.0 and seen == sorted(seen)
-    assert summary["rssi_reports"] == summary["truth"] and summary["records"] == 2 * summary["truth"]
+    assert (
+        summary["rssi_reports"] == summary["truth"] and summary["records"] == 2 * summary["truth"]
+    )
     assert summary["bytes"] == a.stat().st_size
     header = orjson.loads(a.read_bytes().split(b"\n", 1)[0])
     assert header["format"] == "parkwise-trace" and header["version"] == 1
@@ -57,8 +59,10 @@ def test_simulate_to_trace_is_byte_reproducible(tmp_path: Path) -> None:
     reader = read_trace(a)
     models = list(reader)
     assert len(models) == summary["records"]
-    assert sum(len(r.payload.readings) for r in models if isinstance(r.payload, RssiReport)) == (
-        summary["readings"])
+    assert (
+        sum(len(r.payload.readings) for r in models if isinstance(r.payload, RssiReport))
+        == (summary["readings"])
+    )
 
 
 def test_source_date_epoch_fixes_created(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -71,18 +75,27 @@ def write_lines(path: Path, lines: list[bytes]) -> Path:
     return path
 
 
-@pytest.mark.parametrize(("bad", "reason"), [
-    (b'{"t_ms": 1, "kind": "rssi", "payload": {', "malformed_json"),
-    (b'{"t_ms": -1, "kind": "truth", "payload": {}}', "t_ms"),
-    (b'{"t_ms": 1, "kind": "gps", "payload": {}}', "kind"),
-    (b'{"t_ms": 1, "kind": "truth"}', "not_a_record"),
-    (b'{"t_ms": 1, "kind": "rssi", "payload": {"v": 1, "station": "obu-1"}}', "payload"),
-])
-def test_bad_lines_are_reported_with_their_number(tmp_path: Path, bad: bytes,
-                                                  reason: str) -> None:
+@pytest.mark.parametrize(
+    ("bad", "reason"),
+    [
+        (b'{"t_ms": 1, "kind": "rssi", "payload": {', "malformed_json"),
+        (b'{"t_ms": -1, "kind": "truth", "payload": {}}', "t_ms"),
+        (b'{"t_ms": 1, "kind": "gps", "payload": {}}', "kind"),
+        (b'{"t_ms": 1, "kind": "truth"}', "not_a_record"),
+        (b'{"t_ms": 1, "kind": "rssi", "payload": {"v": 1, "station": "obu-1"}}', "payload"),
+    ],
+)
+def test_bad_lines_are_reported_with_their_number(tmp_path: Path, bad: bytes, reason: str) -> None:
     header = orjson.dumps(make_header("s", 0, created=CREATED).model_dump(mode="json"))
-    good = orjson.dumps({"t_ms": 0, "kind": "occupancy", "payload": OccupancyReport(
-        sensor="S1", seq=0, ts_ms=0, occupied=False).model_dump(mode="json")})
+    good = orjson.dumps(
+        {
+            "t_ms": 0,
+            "kind": "occupancy",
+            "payload": OccupancyReport(sensor="S1", seq=0, ts_ms=0, occupied=False).model_dump(
+                mode="json"
+            ),
+        }
+    )
     path = write_lines(tmp_path / "t.jsonl", [header, good, bad, good])
     reader = read_trace(path)
     with pytest.raises(TraceError) as exc:

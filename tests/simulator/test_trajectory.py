@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from functools import cache
 from pathlib import Path
@@ -30,6 +31,11 @@ CAMPUS = Path(__file__).resolve().parents[2] / "deploy" / "sites" / "uab-campus.
 @cache
 def campus() -> Site:
     return load_site(CAMPUS)
+
+
+@cache
+def block() -> Site:
+    return parse_site(generate_grid(1, 1, spots_per_block=8))
 
 
 @cache
@@ -64,7 +70,7 @@ def polyline_distance(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
 def test_urban_trajectory_is_the_study_trajectory() -> None:
     tr = urban_trajectory(4)  # 100 m legs at 10 m/s, 90-degree turns at 10 deg/s
     assert tr.duration_s == pytest.approx(4 * 10 + 3 * 9)
-    t, s = fine(tr)
+    _, s = fine(tr)
     assert np.ptp(s.speed_mps) < 1e-12 and s.speed_mps[0] == pytest.approx(10.0)
     om = np.degrees(s.omega_radps)
     assert set(np.unique(np.round(np.abs(om), 9))) == {0.0, 10.0}
@@ -86,8 +92,14 @@ def test_urban_random_turns_follow_the_seed() -> None:
 
 
 def test_builder_speed_change_and_stop() -> None:
-    tr = (TrajectoryBuilder(speed_mps=10.0).straight(length_m=50).stop(5.0, decel_mps2=2.0)
-          .change_speed(5.0, 1.0).turn(-90, radius_m=20).build())
+    tr = (
+        TrajectoryBuilder(speed_mps=10.0)
+        .straight(length_m=50)
+        .stop(5.0, decel_mps2=2.0)
+        .change_speed(5.0, 1.0)
+        .turn(-90, radius_m=20)
+        .build()
+    )
     s = tr.sample([5.0, 7.5, 12.0, 14.0, 18.0, 21.0])
     assert s.speed_mps.tolist() == pytest.approx([10.0, 5.0, 0.0, 0.0, 3.0, 5.0])
     assert float(tr.sample(13.0).x_m) == pytest.approx(50 + 25.0)  # braking distance v^2/2a
@@ -112,23 +124,45 @@ def test_drive_along_r1_at_constant_speed_on_the_road(kmh: float) -> None:
     assert np.all(np.diff(back.along_m) < 0)
 
 
-def test_campus_road_graph_is_a_loop() -> None:
+def test_campus_road_graph_is_one_road_with_two_dead_ends() -> None:
     g = RoadGraph.from_site(campus())
-    assert len(g.node_xy) == 3 and g.n_components() == 1
-    assert sorted(len(o) for o in g.out_edges) == [2, 2, 2]
+    assert len(g.node_xy) == 2 and g.n_components() == 1
+    assert g.out_edges == (((0, True),), ((0, False),))
+
+
+def test_one_block_is_a_loop() -> None:
+    g = RoadGraph.from_site(block())
+    assert len(g.node_xy) == 4 and g.n_components() == 1
+    assert sorted(len(o) for o in g.out_edges) == [2, 2, 2, 2]
+
+
+def test_dead_ends_turn_round_on_the_spot() -> None:
+    site = campus()
+    g = RoadGraph.from_site(site)
+    legs = random_route(g, np.random.default_rng(0), 500.0)
+    assert all(leg.road == 0 for leg in legs)
+    assert all(a.forward != b.forward for a, b in itertools.pairwise(legs))
+    tr = route_trajectory(g, legs, 20 / 3.6, turnaround_s=6.0)
+    assert_smooth(tr)
+    _, s = fine(tr, 0.02)
+    assert polyline_distance(s.xy, site.road("R1").xy).max() < 1e-6  # never leaves R1
+    spinning = np.abs(s.omega_radps) > 0
+    assert s.speed_mps[spinning].max() == 0.0
+    assert s.omega_radps[spinning] == pytest.approx(math.pi / 6.0)
+    assert spinning.sum() * 0.02 == pytest.approx(6.0 * (len(legs) - 1), abs=0.1)
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
-@pytest.mark.parametrize("where", ["campus", "city"])
+@pytest.mark.parametrize("where", ["campus", "block", "city"])
 def test_random_route_is_smooth_and_on_the_roads(seed: int, where: str) -> None:
-    site = campus() if where == "campus" else city()
+    site = {"campus": campus, "block": block, "city": city}[where]()
     g = RoadGraph.from_site(site)
     rng = np.random.default_rng(seed)
     legs = random_route(g, rng, 1500.0)
-    for a, b in zip(legs, legs[1:], strict=False):  # consecutive legs share a junction
+    for a, b in itertools.pairwise(legs):  # consecutive legs share a junction
         end = g.road_nodes[a.road, 1 if a.forward else 0]
         assert g.road_nodes[b.road, 0 if b.forward else 1] == end
-        assert a.road != b.road
+        assert a.road != b.road or len(g.out_edges[end]) == 1  # back only from a dead end
     tr = route_trajectory(g, legs, 25 / 3.6, start_speed_mps=0.0, lat_accel_mps2=2.0)
     assert_smooth(tr, accel=2.0)
     t, s = fine(tr, 0.02)
@@ -143,7 +177,8 @@ def test_random_route_is_smooth_and_on_the_roads(seed: int, where: str) -> None:
     for i in np.flatnonzero(straight)[::25]:
         p = g.point_at(g.index(s.road(i) or ""), float(s.along_m[i]))
         assert np.hypot(*(p - s.xy[i])) < 1e-6
-    change = np.flatnonzero(np.diff(s.road_index) != 0) + 1
+    # stretches on one road in one direction: split at road changes and turnarounds
+    change = np.flatnonzero((np.diff(s.road_index) != 0) | (s.speed_mps[1:] == 0)) + 1
     for seg in np.split(np.arange(len(t)), change):
         d = np.diff(s.along_m[seg])
         assert np.all(d >= -1e-9) or np.all(d <= 1e-9)
@@ -152,8 +187,10 @@ def test_random_route_is_smooth_and_on_the_roads(seed: int, where: str) -> None:
 def test_turn_rate_follows_speed_and_lateral_acceleration() -> None:
     g = RoadGraph.from_site(city())
     v, a_lat = 8.0, 2.0  # radius v^2 / a = 32 m fits the 100 m blocks
-    legs = [RouteLeg(g.index("H001-000"), 0.0, g.length_m(g.index("H001-000"))),
-            RouteLeg(g.index("V001-001"), 0.0, g.length_m(g.index("V001-001")))]
+    legs = [
+        RouteLeg(g.index("H001-000"), 0.0, g.length_m(g.index("H001-000"))),
+        RouteLeg(g.index("V001-001"), 0.0, g.length_m(g.index("V001-001"))),
+    ]
     tr = route_trajectory(g, legs, v, lat_accel_mps2=a_lat)
     _, s = fine(tr)
     assert np.ptp(s.speed_mps) < 1e-9  # no slowing: the fillet is at the cruise speed
@@ -181,8 +218,9 @@ def test_stops_dwell_at_zero_speed() -> None:
     rate=st.floats(2.0, 30.0),
     speed=st.floats(1.0, 20.0),
 )
-def test_turns_add_up_and_samples_match_segment_ends(angles: list[float], rate: float,
-                                                     speed: float) -> None:
+def test_turns_add_up_and_samples_match_segment_ends(
+    angles: list[float], rate: float, speed: float
+) -> None:
     b = TrajectoryBuilder(speed_mps=speed)
     for a in angles:
         b.turn(a, rate_degps=rate).straight(duration_s=1.0)
@@ -191,7 +229,7 @@ def test_turns_add_up_and_samples_match_segment_ends(angles: list[float], rate: 
     want = math.radians(sum(angles))
     assert math.cos(float(end.heading_rad) - want) == pytest.approx(1.0, abs=1e-9)
     for seg in tr.segments:
-        x, y, h = seg.end_pose()
+        x, y, _ = seg.end_pose()
         s = tr.sample(seg.t0_s + seg.duration_s)
         assert (float(s.x_m), float(s.y_m)) == pytest.approx((x, y), abs=1e-6)
     assert tr.length_m == pytest.approx(speed * tr.duration_s)

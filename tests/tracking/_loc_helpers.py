@@ -68,16 +68,18 @@ def r1_points(n: int, rng: np.random.Generator, margin_m: float = 0.0) -> FloatA
     return xy
 
 
-def loop_drive(speed_mps: float, seconds: int, rate_hz: float = 1.0) -> FloatArray:
-    """Positions of a vehicle driving the R1 -> R2 -> R3 loop at constant speed."""
-    net = campus_network()
-    total = float(net.lengths_m.sum())
-    t = np.arange(0, seconds, 1.0 / rate_hz)
-    g = (speed_mps * t) % total
-    starts = np.concatenate([[0.0], np.cumsum(net.lengths_m)[:-1]])
-    road = np.searchsorted(starts, g, side="right") - 1
-    xy, _ = net.point_at(road, g - starts[road])
-    return xy
+@cache
+def loop_network() -> RoadNetwork:
+    """R1 of the field site closed into a loop by two polyline access roads (with vertices)."""
+    r1 = campus().road("R1").xy
+    end = r1[-1]
+    return RoadNetwork(
+        [
+            ("R1", r1),
+            ("R2", [end, [end[0] + 4.0, end[1]], [end[0] + 4.0, -4.0], [end[0], -4.0]]),
+            ("R3", [[end[0], -4.0], [-4.0, -4.0], r1[0]]),
+        ]
+    )
 
 
 def r1_drive(speed_mps: float, seconds: int, rate_hz: float = 1.0) -> FloatArray:

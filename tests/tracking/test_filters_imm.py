@@ -102,7 +102,6 @@ def compare_implementations(params: IMMParams, n: int, steps: int, seed: int) ->
         xr, Pr = r.model_estimates(ir)
         track("dx_model", xb, xr)
         track("dP_model", Pb, Pr)
-    # the scenario must exercise the models: both modes probable at some point
     return worst
 
 

@@ -63,11 +63,10 @@ def test_refuses_undetermined_gamma_and_too_few_points() -> None:
         fit_channel([1.0, 10.0, 100.0], [-40.0, -67.0, -94.0])
     with pytest.raises(ValueError):
         fit_channel([1.0, -1.0], [-40.0, -40.0])
-    # one sensor per distance: within-sensor spread is zero with offsets
+    # each sensor always at the same distance: no within-sensor spread to fit gamma with
+    dd = np.repeat(np.geomspace(2, 50, 20), 3)
     with pytest.raises(ValueError, match="distances too alike"):
-        fit_channel(
-            np.geomspace(2, 50, 20), -40 - 27 * np.log10(np.geomspace(2, 50, 20)), np.arange(20), 20
-        )
+        fit_channel(dd, -40 - 27 * np.log10(dd), np.repeat(np.arange(20), 3), 20)
 
 
 def test_noisy_recovery_from_a_few_hundred_reports() -> None:
@@ -88,12 +87,14 @@ def test_robust_to_gross_outliers() -> None:
     rng = np.random.default_rng(3)
     d = rng.uniform(2, 40, 2000)
     r = -40 - 27 * np.log10(d) + rng.normal(0, 5, d.size)
+    clean = fit_channel(d, r, robust=False)
     bad = rng.random(d.size) < 0.05
     r[bad] += 35.0
     robust = fit_channel(d, r)
     plain = fit_channel(d, r, robust=False)
-    assert abs(robust.p0_dbm + 40) < 0.6 and abs(robust.gamma - 2.7) < 0.05
-    assert abs(plain.p0_dbm + 40) > abs(robust.p0_dbm + 40)
+    assert abs(robust.p0_dbm - clean.p0_dbm) < 0.2 and abs(robust.gamma - clean.gamma) < 0.015
+    assert abs(plain.p0_dbm - clean.p0_dbm) > 1.0
+    assert abs(robust.sigma_db - 5.0) < 0.4
 
 
 def test_censoring_removes_the_threshold_bias() -> None:

@@ -20,6 +20,7 @@ from tests.tracking._loc_helpers import (
     SIGMA_DB,
     campus,
     campus_network,
+    loop_network,
     r1_points,
     simulate_rssi,
 )
@@ -157,10 +158,15 @@ def test_range_multilateration_noiseless_is_exact() -> None:
 
 
 def test_road_ml_fix_noiseless_is_exact_on_every_road() -> None:
-    net = campus_network()
+    """Also at and near polyline vertices (R2 has corners at s = 4 and 78)."""
+    net = loop_network()
+    assert net.n_roads == 3
     rng = np.random.default_rng(9)
     for r_idx in range(net.n_roads):
-        s = np.concatenate([rng.uniform(0, net.lengths_m[r_idx], 30), [0.0, 4.0, 78.0, 80.0]])
+        corners = net.seg_s0[net.seg_road == r_idx]
+        s = np.concatenate(
+            [rng.uniform(0, net.lengths_m[r_idx], 30), corners, corners - 2e-4, corners + 3e-4]
+        )
         s = np.clip(s, 0, net.lengths_m[r_idx])
         truth, _ = net.point_at(r_idx, s)
         rssi = simulate_rssi(truth, A, rng, sigma_db=0.0, threshold_dbm=None)
@@ -172,7 +178,7 @@ def test_road_ml_fix_noiseless_is_exact_on_every_road() -> None:
 
 
 def test_road_ml_fix_picks_the_road_when_not_told() -> None:
-    net = campus_network()
+    net = loop_network()
     rng = np.random.default_rng(10)
     s = rng.uniform(15, 90, 40)
     truth, _ = net.point_at(0, s)

@@ -87,10 +87,10 @@ def test_project_onto_a_given_road(net: RoadNetwork, q: np.ndarray, data: st.Dat
     assert np.allclose(pr.along_m, only.project(q).along_m, atol=1e-7)
 
 
-@settings(max_examples=60, deadline=None)
-@given(networks(), points, st.floats(0.0, 50.0))
-def test_roads_near(net: RoadNetwork, q: np.ndarray, radius: float) -> None:
-    pt, rd = net.roads_near(q, radius)
+@settings(max_examples=80, deadline=None)
+@given(networks(), points, st.floats(0.0, 50.0), st.booleans())
+def test_roads_near(net: RoadNetwork, q: np.ndarray, radius: float, brute: bool) -> None:
+    pt, rd = net.roads_near(q, radius, brute=brute)
     dist = _all_segment_distances(net, q)
     per_road = np.full((q.shape[0], net.n_roads), np.inf)
     for r in range(net.n_roads):

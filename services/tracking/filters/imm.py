@@ -17,7 +17,7 @@ When the selected slots ``idx`` are a contiguous ascending range the engine work
 of the storage in place; otherwise it gathers, works, and scatters back. ``idx`` must not
 repeat a slot.
 
-One step (Bar-Shalom, Li and Kirubarajan, ch. 11.6), ``M`` row-stochastic
+One step (the IMM of Bar-Shalom, Li and Kirubarajan), ``M`` row-stochastic
 --------------------------------------------------------------------------
 Mixing (``predict``)::
 
@@ -39,6 +39,7 @@ Update: ``H`` selects ``x`` and ``y``, so with ``A = P[:, 0]`` and ``B = P[:, 2]
     K = [A B] S^-1 = [K0 K1]       x += K y       P -= K0 A' + K1 B'   (= P - K S K')
 
 the last over the upper triangle only (symmetric by construction; PSD to round-off).
+``R`` must be positive definite.
 Likelihoods in the log domain, ``log L_j = -(y' S^-1 y + log det S)/2 - log(2 pi)``, and
 ``mu_j = cbar_j L_j / sum_i cbar_i L_i`` evaluated relative to the largest ``log L``.
 

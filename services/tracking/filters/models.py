@@ -55,6 +55,15 @@ and, for ``|theta| < 1e-3``, by their series (truncation below 1e-21 relative)::
 
 so that ``T = 0`` gives ``F = I`` and ``Q = 0`` for any ``w``.
 
+IMM parameters
+--------------
+``IMMParams.transition`` is row-stochastic: ``M[i, j]`` is the probability of switching from
+model ``i`` to model ``j`` in one step, so the predicted mode probabilities are
+``cbar = mu M``. (The reference study's matrix, written column-wise as
+``[[0.95, 0.10], [0.05, 0.90]]``, is the default ``[[0.95, 0.05], [0.10, 0.90]]`` here.)
+A single model (``models=("cv",)`` or ``("ct",)``, ``transition=[[1]]``, ``mu0=(1,)``, see
+``IMMParams.single``) makes the engine a plain KF-CV or EKF-CT.
+
 Both a scalar (one state, ``(5,)``) and a batched (``(N, 5)`` states, ``(N,)`` steps)
 version of each model are provided; the batched IMM engine uses ``ct_coefficients``.
 """

@@ -27,8 +27,8 @@ Robustness: iteratively reweighted least squares, a few passes with Huber weight
 ``w = min(1, k s / |e|)`` (``k = 1.345``, ``s = 1.4826 MAD(e)``), then a few with Tukey's
 biweight ``w = (1 - (e / (c s))^2)^2`` for ``|e| < c s`` (``c = 4.685``; 95 % efficient
 for Gaussian data), which rejects gross outliers outright where Huber only bounds their
-pull. ``sigma_db`` is the final MAD scale. ``cov`` is the 2 x 2 covariance of
-``(P0, gamma)``, ``sigma^2 (X'WX)^-1``.
+pull. ``sigma_db`` is the MAD scale of the readings the biweight kept. ``cov`` is the
+2 x 2 covariance of ``(P0, gamma)``, ``sigma^2 (X'WX)^-1``.
 
 Detection threshold: readings exist only above the receiver threshold, so at long range
 the heard ones are biased strong and a naive fit under-estimates gamma (on the field
@@ -52,7 +52,10 @@ Survey calibration: RSSI between sensors at known positions (``survey_calibratio
 ranges ``sqrt(|a_i - a_j|^2 + h^2)``, offsets attributed to the transmitting sensor
 ``pair_i``. Sensor-to-sensor links are at ground level (``h`` 0): their channel can
 differ from the vehicle's (antenna 1.5 m up), so a survey is a starting point and the
-online calibrator the reference.
+online calibrator the reference. One survey of the 20-sensor field (380 ordered links, about
+365 heard; simulated with the vehicle's channel at h 0): P0 RMS error 1.2 dB and gamma 0.08
+with censoring (bias -0.06 dB / -0.006, 100 runs); ignoring the unheard links biases them
+by -1.6 dB / -0.13.
 
 Online calibration (``OnlineChannelCalibrator``): live tracking gives (estimated position,
 report) pairs from a channel-insensitive pipeline (linear-power WAPM, road projection,
@@ -65,14 +68,22 @@ times: re-localize the stored reports by maximum likelihood with the current fit
 refit: coordinate descent on the joint likelihood of channel and positions. Unheard
 sensors of a stored report are censored readings (with ``threshold_dbm``).
 
-Measured on the field layout (5 min driving R1 at 10 km/h, 300 reports, positions from
-linear WAPM + a CV Kalman filter + road projection, mean error 1.7 m; 8 seeds, bias and
-RMS error of the refit from a channel 3 dB / 0.3 off): with all distances and no
-re-localization P0 -0.27 / 0.34 dB, gamma -0.002 / 0.016; one round of re-localization
-+0.17 / 0.28 dB, +0.018 / 0.025; leaving out sensors nearer than 5 m (8 m) made both
-worse, -0.35 / 0.43 dB (-0.45 / 0.50 dB). The fit from the true positions: +0.02 / 0.22
-dB, +0.002 / 0.017. Hence the defaults ``min_distance_m`` 0 and ``rounds`` 1. Road-
-constrained ML fixes with any of these fits are within 0.01 m of the true channel's. The
+Measured on the field layout (5 min driving R1 to and fro at 10 km/h, 300 reports, P0 -40,
+gamma 2.7, 5 dB, h 1.5 m; positions from linear WAPM + a CV Kalman filter + road
+projection, mean error 1.7 m; 12 seeds; bias / RMS error of the refit):
+
+    positions, min_distance_m, rounds     P0 (dB)         gamma
+    true positions, 0, 0                  +0.04 / 0.23    +0.004 / 0.015
+    pipeline, 0, 0                        -0.23 / 0.33    +0.001 / 0.014
+    pipeline, 0, 1 (the defaults)         +0.20 / 0.30    +0.018 / 0.023
+    pipeline, 5, 1                        -0.18 / 0.39    -0.005 / 0.022
+    pipeline, 8, 1                        -0.29 / 0.53    -0.012 / 0.030
+
+Leaving out near sensors did not help here (the road projection already removes the
+lateral part of the WAPM bias), so ``min_distance_m`` defaults to 0; a round of
+re-localization removes most of the dependence on the pipeline's bias. The first fit uses
+only the pipeline positions, so the result does not depend on how wrong the configured
+channel was (3 dB / 0.3 in either direction alike). The
 fit counts as converged when it rests on ``min_readings`` readings with a spread of
 ``log10 d`` of at least ``min_log10_spread``, its standard errors are below
 ``tol_p0_db`` / ``tol_gamma``, and two successive refits agree within those tolerances.
@@ -137,6 +148,7 @@ def _robust_weights(kind: str, e: FloatArray, sigma: float) -> FloatArray:
 
 
 def _mad(e: FloatArray) -> float:
+    """Robust scale: 1.4826 times the median absolute deviation."""
     return float(MAD_SCALE * np.median(np.abs(e - np.median(e))))
 
 
@@ -307,10 +319,12 @@ def _fit_tobit(
 
 
 def _norm_logpdf(z: FloatArray) -> FloatArray:
+    """Log density of the standard normal."""
     return np.asarray(-0.5 * z * z - 0.5 * np.log(2.0 * np.pi))
 
 
 def _norm_logcdf(z: FloatArray) -> FloatArray:
+    """Log distribution function of the standard normal, accurate in the tail."""
     return np.asarray(special.log_ndtr(z))
 
 
@@ -325,6 +339,7 @@ def _fit_once(
     min_points: int,
     min_log10_spread: float,
 ) -> ChannelFit:
+    """One robust fit of the readings given (no censoring); refuses undetermined data."""
     n = d.size
     n_par = 2 + (0 if sensor is None else int(np.unique(sensor).size) - 1)
     if n < max(min_points, n_par + 2):
@@ -361,7 +376,8 @@ def _fit_once(
             if stable:
                 break
     e = r - p0 - g * x - (0.0 if offsets is None else offsets[sensor])
-    sigma = max(_mad(e), 1e-6)
+    inliers = e[w > 0] if robust and np.count_nonzero(w > 0) > n_par else e
+    sigma = max(_mad(inliers), 1e-6)
     dof = max(n - n_par, 1)
     sigma_out = sigma * np.sqrt(n / dof)
     return ChannelFit(
@@ -493,6 +509,7 @@ class OnlineChannelCalibrator:
         return d, self._rssi[far], sensor.astype(np.intp)
 
     def _fit_at(self, xy: FloatArray) -> ChannelFit:
+        """Fit from the stored reports with the vehicles at ``xy``."""
         d, r, sensor = self._readings(xy)
         return fit_channel(
             d,
@@ -506,6 +523,7 @@ class OnlineChannelCalibrator:
         )
 
     def _relocalize(self, fit: ChannelFit) -> FloatArray:
+        """Maximum-likelihood positions of the stored reports under ``fit``."""
         p0 = fit.sensor_p0_dbm(self.anchors.shape[0])
         if self.network is not None:
             road = self.network.project(self._xy).road_idx

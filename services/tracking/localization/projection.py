@@ -80,6 +80,7 @@ def project_on_line(xy: npt.ArrayLike, p0: npt.ArrayLike, p1: npt.ArrayLike) -> 
 
 
 def _as_points(xy: npt.ArrayLike) -> FloatArray:
+    """Validate an ``(N, 2)`` array of points."""
     q = np.asarray(xy, dtype=float)
     if q.ndim != 2 or q.shape[1] != 2:
         raise ValueError(f"expected points of shape (N, 2), got {q.shape}")
@@ -183,6 +184,7 @@ class RoadNetwork:
         return p, u, d2
 
     def _result(self, q: FloatArray, seg: IntArray) -> Projection:
+        """The projection of points ``q`` onto the given segments."""
         p, u, d2 = self._foot(q, seg)
         return Projection(
             road_idx=self.seg_road[seg],
@@ -216,6 +218,7 @@ class RoadNetwork:
         return best
 
     def _nearest_segment(self, q: FloatArray, brute: bool | None = None) -> IntArray:
+        """Index of the nearest segment of each point (exhaustive or KD-tree search)."""
         n = q.shape[0]
         if n == 0:
             return np.zeros(0, dtype=np.intp)
@@ -272,11 +275,15 @@ class RoadNetwork:
         best = segs[np.arange(q.shape[0]), np.argmin(d2, axis=1)]
         return self._result(q, best.astype(np.intp))
 
-    def roads_near(self, xy: npt.ArrayLike, radius_m: float) -> tuple[IntArray, IntArray]:
+    def roads_near(
+        self, xy: npt.ArrayLike, radius_m: float, *, brute: bool | None = None
+    ) -> tuple[IntArray, IntArray]:
         """``(point_idx, road_idx)`` pairs of every road within ``radius_m`` of each point."""
         q = _as_points(xy)
         n = q.shape[0]
-        if self.n_segments <= BRUTE_FORCE_SEGMENTS:
+        if brute is None:
+            brute = self.n_segments <= BRUTE_FORCE_SEGMENTS
+        if brute:
             point = np.repeat(np.arange(n, dtype=np.intp), self.n_segments)
             seg = np.tile(np.arange(self.n_segments, dtype=np.intp), n)
         else:

@@ -96,6 +96,7 @@ class Fixes:
 
 
 def _as_batch(rssi: npt.ArrayLike, anchors: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """Validate ``rssi`` (N, n), a single row promoted, against anchors (n, 2)."""
     r = np.asarray(rssi, dtype=float)
     a = np.asarray(anchors, dtype=float)
     if r.ndim == 1:

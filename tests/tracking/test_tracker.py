@@ -1,0 +1,149 @@
+"""The tracker end to end on simulated reports: accuracy, lifecycle, bad input."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.bench.accuracy import FieldData, field_data, track_field
+from services.tracking.tracker import Tracker, TrackerConfig
+from shared.contracts import RssiReading, RssiReport
+from shared.site import Site, load_site
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def site() -> Site:
+    return load_site(ROOT / "deploy" / "sites" / "uab-campus.geojson")
+
+
+@pytest.fixture(scope="module")
+def drives(site: Site) -> FieldData:
+    return field_data(site, 10.0, range(100, 124))
+
+
+def _mean_error(xy: np.ndarray, truth: np.ndarray) -> float:
+    e = np.hypot(*(xy - truth).reshape(-1, 2).T)
+    return float(np.nanmean(e))
+
+
+def test_default_pipeline_accuracy_against_truth(site: Site, drives: FieldData) -> None:
+    best = _mean_error(track_field(site, TrackerConfig(), drives), drives.truth)
+    raw_wapm = _mean_error(
+        track_field(site, TrackerConfig(positioning="wapm", road="none", motion="raw"), drives),
+        drives.truth,
+    )
+    study = _mean_error(
+        track_field(
+            site, TrackerConfig(positioning="wapm-study", road="none", motion="raw"), drives
+        ),
+        drives.truth,
+    )
+    # the reference study's field result was 2.64 m at 10 km/h
+    assert best < 1.8, best
+    assert best < 0.5 * raw_wapm < study
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        TrackerConfig(positioning="ml", road="none", motion="cv"),
+        TrackerConfig(positioning="ml", road="none", motion="ct"),
+        TrackerConfig(positioning="ml", road="none", motion="imm"),
+        TrackerConfig(positioning="ml", road="project", motion="imm"),
+        TrackerConfig(positioning="wapm", road="project", motion="kf1d"),
+        TrackerConfig(positioning="multilat", road="project", motion="raw"),
+    ],
+    ids=lambda c: f"{c.positioning}+{c.road}+{c.motion}",
+)
+def test_every_pipeline_tracks(site: Site, drives: FieldData, cfg: TrackerConfig) -> None:
+    few = FieldData(
+        drives.rssi[:4],
+        drives.t_ms,
+        drives.truth[:4],
+        drives.p0_true[:4],
+        drives.seeds[:4],
+        drives.speed_kmh,
+    )
+    xy = track_field(site, cfg, few)
+    assert np.mean(np.isfinite(xy[..., 0])) > 0.95
+    assert _mean_error(xy, few.truth) < 6.0
+
+
+def _report(vehicle: str, seq: int, ts_ms: int, readings: dict[str, float]) -> RssiReport:
+    return RssiReport(
+        station=f"obu-{vehicle}",
+        vehicle=vehicle,
+        seq=seq,
+        ts_ms=ts_ms,
+        readings=tuple(RssiReading(sensor=k, rssi_dbm=v) for k, v in readings.items()),
+    )
+
+
+def _readings(site: Site, drives: FieldData, run: int, k: int) -> dict[str, float]:
+    row = drives.rssi[run, k]
+    return {site.sensors[j].id: float(row[j]) for j in np.flatnonzero(np.isfinite(row))}
+
+
+def test_lifecycle_statuses_and_out_of_order(site: Site, drives: FieldData) -> None:
+    tr = Tracker(site)
+    t0 = 1_765_533_600_000
+    statuses = []
+    for k in range(8):
+        out = tr.step([_report("car-1", k, t0 + 1000 * k, _readings(site, drives, 0, k))])
+        assert len(out) == 1
+        statuses.append(out[0].status)
+    assert statuses[0] == "tentative" and statuses[-1] == "confirmed"
+    late = tr.step([_report("car-1", 99, t0 + 2500, _readings(site, drives, 0, 3))])
+    assert late == [] and tr.counters["out_of_order"] == 1
+    coasting, deleted = tr.tick(t0 + 7000 + 4000)
+    assert coasting == ["car-1"] and deleted == []
+    _, deleted = tr.tick(t0 + 7000 + 61_000)
+    assert deleted == ["car-1"]
+    assert "car-1" not in tr.lifecycle.tracks
+
+
+def test_unknown_sensors_and_empty_reports_are_counted_not_fatal(
+    site: Site, drives: FieldData
+) -> None:
+    tr = Tracker(site)
+    t0 = 1_765_533_600_000
+    good = _readings(site, drives, 0, 0)
+    out = tr.step(
+        [
+            _report("car-1", 0, t0, {**good, "NOPE": -50.0}),
+            _report("car-2", 0, t0, {}),
+            _report("car-3", 0, t0, {"S01": -60.0}),
+        ]
+    )
+    assert [e.vehicle for e in out] == ["car-1"]
+    assert tr.counters["unknown_sensor_readings"] == 1
+    assert tr.counters["no_fix"] >= 2
+
+
+def test_two_reports_of_one_vehicle_in_a_batch_are_applied_in_time_order(
+    site: Site, drives: FieldData
+) -> None:
+    t0 = 1_765_533_600_000
+    a = _report("car-1", 0, t0, _readings(site, drives, 0, 0))
+    b = _report("car-1", 1, t0 + 1000, _readings(site, drives, 0, 1))
+    together = Tracker(site).step([b, a])
+    apart = Tracker(site)
+    one = apart.step([a]) + apart.step([b])
+    # one estimate per report, in the order the batch gave them
+    assert [e.ts_ms for e in together] == [t0 + 1000, t0]
+    assert sorted(e.model_dump_json() for e in together) == sorted(e.model_dump_json() for e in one)
+
+
+def test_estimates_carry_wgs84_and_local_frame(site: Site, drives: FieldData) -> None:
+    tr = Tracker(site)
+    t0 = 1_765_533_600_000
+    est = tr.step([_report("car-1", 0, t0, _readings(site, drives, 0, 5))])[0]
+    lat, lon = site.frame.to_wgs84(est.x_m, est.y_m)
+    assert est.lat == pytest.approx(float(lat)) and est.lon == pytest.approx(float(lon))
+    assert est.road == "R1" and est.along_m is not None
+    c = np.array(est.cov_xy_m2)
+    assert np.allclose(c, c.T) and np.all(np.linalg.eigvalsh(c) > 0)
