@@ -91,6 +91,9 @@ def track(
     motion: Annotated[str, typer.Option(help="raw | cv | ct | imm | kf1d")] = "kf1d",
     strongest: Annotated[int | None, typer.Option(help="Use the k strongest readings")] = None,
     batch_ms: Annotated[int, typer.Option(help="Reports within this window form a batch")] = 50,
+    self_calibrate: Annotated[
+        bool, typer.Option(help="Refit P0, gamma and sensor offsets from the reports")
+    ] = False,
 ) -> None:
     """Track vehicles offline: the same code the tracking service runs."""
     from services.tracking.offline import OfflineError, track_file
@@ -106,6 +109,7 @@ def track(
             motion=motion,
             strongest_k=strongest,
             batch_ms=batch_ms,
+            self_calibrate=self_calibrate,
             errors=err,
         )
     except OfflineError as exc:

@@ -50,12 +50,17 @@ from services.simulator.scenario import (
 from services.simulator.trajectory import drive_along_road, urban_trajectory
 from services.tracking.filters import IMMParams
 from services.tracking.localization import (
-    OnlineChannelCalibrator,
     RoadNetwork,
     ml_fix,
     survey_calibration,
 )
-from services.tracking.tracker import Tracker, TrackerConfig
+from services.tracking.tracker import (
+    Tracker,
+    TrackerConfig,
+    channel_from_fit,
+    channel_insensitive_config,
+    make_calibrator,
+)
 from shared.contracts import GroundTruth, RssiReading, RssiReport
 from shared.site import Channel, Site, load_site
 
@@ -254,9 +259,15 @@ class FieldData:
     speed_kmh: float
 
     def reports(
-        self, site: Site, first: int = 0, stop: int | None = None
+        self,
+        site: Site,
+        first: int = 0,
+        stop: int | None = None,
+        *,
+        prefix: str = "run",
+        t0_ms: int = 0,
     ) -> list[list[RssiReport]]:
-        """Per step, the reports of runs ``first:stop`` (run ``r`` is vehicle ``run-r``)."""
+        """Per step, the reports of runs ``first:stop`` (run ``r`` is vehicle ``{prefix}-r``)."""
         ids = [s.id for s in site.sensors]
         stop = len(self.seeds) if stop is None else stop
         steps: list[list[RssiReport]] = []
@@ -268,10 +279,10 @@ class FieldData:
                 step.append(
                     RssiReport.model_construct(
                         v=1,
-                        station=f"obu-{r}",
-                        vehicle=f"run-{r}",
+                        station=f"obu-{prefix}-{r}",
+                        vehicle=f"{prefix}-{r}",
                         seq=k,
-                        ts_ms=START_MS + int(t),
+                        ts_ms=START_MS + t0_ms + int(t),
                         readings=tuple(
                             RssiReading.model_construct(sensor=ids[j], rssi_dbm=float(row[j]))
                             for j in heard
@@ -318,7 +329,7 @@ def track_field(
         tracker = Tracker(site, cfg)
         for k, step in enumerate(data.reports(site)):
             for est in tracker.step(step):
-                xy[int(est.vehicle[4:]), k] = (est.x_m, est.y_m)
+                xy[int(est.vehicle.rsplit("-", 1)[1]), k] = (est.x_m, est.y_m)
         return xy
     for r in range(R):
         tracker = Tracker(site, cfg)
@@ -393,15 +404,16 @@ def _tune_field(site: Site, base: TrackerConfig, tuning: Sequence[FieldData]) ->
 
 
 def _survey_channels(
-    site: Site, data: FieldData, true_channel: RadioChannel, configured: Channel, rounds: int = 10
+    site: Site, data: FieldData, true_channel: RadioChannel, rounds: int = 10
 ) -> list[tuple[Channel, FloatArray]]:
+    """Per run, P0, gamma and per-sensor offsets from a sensor-to-sensor survey of its field."""
     out = []
-    for r, s in enumerate(data.seeds):
+    for s in data.seeds:
         traj = drive_along_road(site, "R1", data.speed_kmh / 3.6)
         radio = Scenario(site, (Vehicle(0, traj),), true_channel, seed=s).draw_field()
         sv = survey(radio, rounds, np.random.default_rng([s, 77]))
         heard = np.isfinite(sv.rssi_dbm)
-        k_idx, link = np.nonzero(heard)
+        _, link = np.nonzero(heard)
         fit = survey_calibration(
             site.sensor_xy,
             sv.tx[link],
@@ -411,49 +423,31 @@ def _survey_channels(
             per_sensor=True,
             offset_prior_db=2.0,
         )
-        ch = configured.model_copy(update={"p0_dbm": fit.p0_dbm, "gamma": fit.gamma})
-        out.append((ch, fit.sensor_p0_dbm(len(site.sensors))))
-        del r, k_idx
+        out.append(channel_from_fit(site, fit))
     return out
 
 
 def _online_channels(
-    site: Site, data: FieldData, true_channel: RadioChannel, configured: Channel, drives: int = 8
+    site: Site, data: FieldData, true_channel: RadioChannel, drives: int = 8
 ) -> tuple[list[tuple[Channel, FloatArray]], dict[str, float]]:
     """Per scored run, calibrate from ``drives`` earlier drives through the same field."""
     net = RoadNetwork.from_site(site)
-    insensitive = TrackerConfig(positioning="wapm", road="project", motion="kf1d")
     warm = [
         field_data(site, data.speed_kmh, data.seeds, true_channel, vehicle=v)
         for v in range(1, drives + 1)
     ]
-    tracked = [track_field(site, insensitive, w) for w in warm]
+    tracked = [track_field(site, channel_insensitive_config(), w) for w in warm]
     out: list[tuple[Channel, FloatArray]] = []
     p0_err: list[float] = []
     gamma_err: list[float] = []
     for r in range(len(data.seeds)):
-        cal = OnlineChannelCalibrator(
-            site.sensor_xy,
-            configured.antenna_height_m,
-            p0_dbm=np.full(len(site.sensors), configured.p0_dbm),
-            gamma=configured.gamma,
-            network=net,
-            min_readings=1000,
-            per_sensor=True,
-            offset_prior_db=2.0,
-            threshold_dbm=None,
-        )
+        cal = make_calibrator(site, net)
         for w, xy in zip(warm, tracked, strict=True):
             cal.add(xy[r], w.rssi[r])
         fit = cal.refit() or cal.fit
         p0_err.append(fit.p0_dbm - true_channel.p0_dbm)
         gamma_err.append(fit.gamma - true_channel.gamma)
-        out.append(
-            (
-                configured.model_copy(update={"p0_dbm": fit.p0_dbm, "gamma": fit.gamma}),
-                fit.sensor_p0_dbm(len(site.sensors)),
-            )
-        )
+        out.append(channel_from_fit(site, fit))
     return out, {
         "p0_bias_db": float(np.mean(p0_err)),
         "p0_rms_db": float(np.sqrt(np.mean(np.square(p0_err)))),
@@ -485,12 +479,12 @@ def section_bc(site: Site, runs: int, seed: int, out: Path, console: Console) ->
     name = "default + per-sensor P0 from the sensor survey"
     results[name] = {}
     for d in scored:
-        chans = _survey_channels(site, d, true_ch, site.channel)
+        chans = _survey_channels(site, d, true_ch)
         results[name][d.speed_kmh] = _errors(track_field(site, default_cfg, d, chans), d.truth)
     name = "default + online self-calibration (per-sensor P0)"
     results[name] = {}
     for d in scored:
-        chans, _ = _online_channels(site, d, true_ch, site.channel)
+        chans, _ = _online_channels(site, d, true_ch)
         results[name][d.speed_kmh] = _errors(track_field(site, default_cfg, d, chans), d.truth)
     table = Table(
         title=f"(b) field experiment, uab-campus R1: {runs} scored drives per speed, "
@@ -529,12 +523,12 @@ def section_bc(site: Site, runs: int, seed: int, out: Path, console: Console) ->
         m["default, channel off (no calibration)"][d.speed_kmh] = _errors(
             track_field(wrong_site, default_cfg, d), d.truth
         )
-        chans, stats = _online_channels(wrong_site, d, true_ch, wrong)
+        chans, stats = _online_channels(wrong_site, d, true_ch)
         cal_stats[d.speed_kmh] = stats
         m["default + online self-calibration"][d.speed_kmh] = _errors(
             track_field(wrong_site, default_cfg, d, chans), d.truth
         )
-        chans = _survey_channels(wrong_site, d, true_ch, wrong)
+        chans = _survey_channels(wrong_site, d, true_ch)
         m["default + survey self-calibration"][d.speed_kmh] = _errors(
             track_field(wrong_site, default_cfg, d, chans), d.truth
         )

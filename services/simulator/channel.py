@@ -30,9 +30,15 @@ hears only readings at or above ``threshold_dbm``; a heard reading is an outlier
 probability ``p_outlier`` (off by ``+-outlier_db * U(0.5, 1.5)``, re-quantized, dropped if
 then below the threshold) and is lost with probability ``p_missing``.
 
-Only sensors within a cut-off range are evaluated: beyond
-``10^((max P0_s - threshold + z sqrt(sigma_shad^2 + sigma_F^2)) / (10 gamma))`` a
-reading is heard with probability below ``Q(z)`` (``z = range_sigmas = 4``: 3e-5).
+Two shortcuts keep city-scale runs affordable, both with negligible effect:
+
+- only the sensors within their cut-off range are evaluated: beyond
+  ``10^((P0_s + o_s - threshold + z sqrt(sigma_shad^2 + sigma_F^2)) / (10 gamma))`` a
+  reading is heard with probability below ``Q(z)`` (``z = range_sigmas = 4``: 3e-5), and a
+  sensor entering the evaluated set starts from its stationary shadowing;
+- fading and the receiver are drawn only for readings whose mean plus shadowing is within
+  ``fading_margin_db`` (the 1 - 1e-12 quantile of ``F``) plus half a quantization step of
+  the threshold; the others cannot be heard.
 
 Sensor-to-sensor surveys (channel self-calibration) use the same model at ground level
 (``h = 0``): shadowing is static and reciprocal per link, fading independent per round.
@@ -49,7 +55,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
 from scipy.special import digamma, polygamma
-from scipy.stats import poisson
+from scipy.stats import chi2, ncx2, poisson
 
 from shared.site import Site
 
@@ -85,6 +91,16 @@ def _fading_moments_db(kind: str, k_linear: float, n: int) -> tuple[float, float
     var_ln = float(w @ polygamma(1, n + j)) + float(w @ (psi - w @ psi) ** 2)
     k = k_linear if kind == "rician" else 0.0
     return _DB * (mean_ln - math.log(2.0 * n * (k + 1.0))), _DB * math.sqrt(var_ln)
+
+
+@lru_cache(maxsize=64)
+def _fading_tail_db(kind: str, k_linear: float, n: int) -> float:
+    """The 1 - 1e-12 quantile of the centred fading ``F``, dB."""
+    if kind == "none":
+        return 0.0
+    k = k_linear if kind == "rician" else 0.0
+    y = float(chi2.isf(1e-12, 2 * n) if k == 0 else ncx2.isf(1e-12, 2 * n, 2 * n * k))
+    return _DB * math.log(y / (2.0 * n * (k + 1.0))) - _fading_moments_db(kind, k_linear, n)[0]
 
 
 @dataclass(frozen=True)
@@ -166,14 +182,23 @@ class RadioChannel:
 
     def cutoff_range_m(self, p0_max_dbm: float, height_m: float | None = None) -> float:
         """Horizontal range beyond which a reading is heard with probability < Q(z)."""
+        return float(self.cutoff_ranges_m(np.array([p0_max_dbm]), height_m)[0])
+
+    def cutoff_ranges_m(self, p0_dbm: npt.ArrayLike, height_m: float | None = None) -> FloatArray:
+        """``cutoff_range_m`` for each transmitter P0 (inf without a useful threshold)."""
         h = self.antenna_height_m if height_m is None else height_m
         sigma = math.hypot(self.shadowing_db, self.fading_std_db)
-        margin = p0_max_dbm - self.threshold_dbm + self.range_sigmas * sigma
+        margin = np.asarray(p0_dbm, dtype=float) - self.threshold_dbm + self.range_sigmas * sigma
         exponent = margin / (10.0 * self.gamma)
-        if exponent > 100:  # no useful threshold: every sensor is a candidate
-            return math.inf
-        d = 10**exponent
-        return math.sqrt(max(d * d - h * h, 0.0)) + self.reference_m
+        with np.errstate(over="ignore"):
+            d = np.where(exponent > 100, np.inf, 10.0 ** np.minimum(exponent, 100))
+        return np.asarray(np.sqrt(np.maximum(d * d - h * h, 0.0)) + self.reference_m, dtype=float)
+
+    @property
+    def fading_margin_db(self) -> float:
+        """Centred fading exceeded with probability below 1e-12: below the threshold by
+        more than this (and half a quantization step), a reading cannot be heard."""
+        return _fading_tail_db(self.fading, 10 ** (self.rician_k_db / 10), self.fading_samples)
 
     def fading_db(self, rng: np.random.Generator, shape: tuple[int, ...]) -> FloatArray:
         """Centred window-averaged fading, dB."""
@@ -222,7 +247,7 @@ class RadioField:
     sensor_xy: FloatArray
     p0_dbm: FloatArray  # true P0 of each sensor, offset included
     offsets_db: FloatArray
-    range_m: float
+    ranges_m: FloatArray  # (n,) cut-off range of each sensor
     tree: cKDTree = field(repr=False)
 
     @classmethod
@@ -243,8 +268,7 @@ class RadioField:
         )
         offsets = channel.offset_sigma_db * rng.standard_normal(n)
         p0 = base + offsets
-        rng_m = channel.cutoff_range_m(float(p0.max()) if n else channel.p0_dbm)
-        return cls(channel, xy, p0, offsets, rng_m, cKDTree(xy))
+        return cls(channel, xy, p0, offsets, channel.cutoff_ranges_m(p0), cKDTree(xy))
 
     @classmethod
     def for_site(cls, site: Site, channel: RadioChannel, rng: np.random.Generator) -> RadioField:
@@ -253,6 +277,11 @@ class RadioField:
             [channel.p0_dbm if s.p0_dbm is None else s.p0_dbm for s in site.sensors], dtype=float
         )
         return cls.draw(channel, site.sensor_xy, rng, base)
+
+    @property
+    def range_m(self) -> float:
+        """The largest cut-off range of any sensor."""
+        return float(self.ranges_m.max()) if len(self.ranges_m) else 0.0
 
     @property
     def n_sensors(self) -> int:
@@ -287,8 +316,9 @@ class PathSampler:
     """RSSI along one vehicle's path; keeps the shadowing state from call to call.
 
     Each call takes the next block of samples, in time order. Only the sensors within
-    the cut-off range of the block are evaluated; a sensor entering that set starts from
-    its stationary distribution.
+    their cut-off range of the block's points are evaluated; a sensor entering that set
+    starts from its stationary distribution. (Splitting long blocks into tighter stretches
+    was measured slower: the neighbour queries cost more than the elements saved.)
     """
 
     def __init__(self, radio: RadioField, rng: np.random.Generator) -> None:
@@ -307,8 +337,11 @@ class PathSampler:
             return np.arange(f.n_sensors, dtype=np.int64)
         c = xy.mean(axis=0)
         spread = float(np.sqrt(((xy - c) ** 2).sum(axis=1)).max())
-        idx = f.tree.query_ball_point(c, f.range_m + spread)
-        return np.sort(np.asarray(idx, dtype=np.int64))
+        found = f.tree.query_ball_point(c, f.range_m + spread, return_sorted=True)
+        idx = np.fromiter(found, dtype=np.int64, count=len(found))
+        near = np.hypot(*(f.sensor_xy[idx] - c).T) <= f.ranges_m[idx] + spread
+        out: IntArray = idx[near]
+        return out
 
     def sample(self, xy: npt.ArrayLike, distance_m: npt.ArrayLike) -> tuple[IntArray, FloatArray]:
         """``(sensor indices (m,), rssi_dbm (B, m))`` for positions ``xy`` (B, 2).
@@ -323,13 +356,12 @@ class PathSampler:
         m, n = len(idx), len(p)
         if n == 0:
             return idx, np.zeros((0, m))
-        # shadowing: carry the state of sensors seen in the previous block
+        # shadowing: carry the state of sensors seen in the previous call
         prev = np.full(m, np.nan)
         if len(self._idx) and m:
-            pos = np.searchsorted(self._idx, idx)
-            pos_c = np.minimum(pos, len(self._idx) - 1)
-            keep = self._idx[pos_c] == idx
-            prev[keep] = self._val[pos_c[keep]]
+            pos = np.minimum(np.searchsorted(self._idx, idx), len(self._idx) - 1)
+            keep = self._idx[pos] == idx
+            prev[keep] = self._val[pos[keep]]
         fresh = np.isnan(prev)
         prev[fresh] = ch.shadowing_db * rng.standard_normal(int(fresh.sum()))
         last = dist[0] if self._last_distance is None else self._last_distance
@@ -340,11 +372,16 @@ class PathSampler:
         self._idx, self._val, self._last_distance = idx, shadow[-1].copy(), float(dist[-1])
         # path loss at the 3-D distance
         s_xy = f.sensor_xy[idx]
-        d2 = ((p[:, None, :] - s_xy[None, :, :]) ** 2).sum(axis=-1) + ch.antenna_height_m**2
-        d2 = np.maximum(d2, ch.reference_m**2)
-        rssi = f.p0_dbm[idx][None, :] - 5.0 * ch.gamma * np.log10(d2) + shadow
-        rssi += ch.fading_db(rng, (n, m))
-        return idx, ch.receive(rssi, rng)
+        dx = p[:, 0:1] - s_xy[:, 0]
+        dy = p[:, 1:2] - s_xy[:, 1]
+        d2 = np.maximum(dx * dx + dy * dy + ch.antenna_height_m**2, ch.reference_m**2)
+        mean = f.p0_dbm[idx] - 5.0 * ch.gamma * np.log10(d2) + shadow
+        # fading and reception only where a reading can reach the threshold
+        reach = mean >= ch.threshold_dbm - ch.resolution_db / 2 - ch.fading_margin_db
+        out = np.full((n, m), np.nan)
+        k = int(np.count_nonzero(reach))
+        out[reach] = ch.receive(mean[reach] + ch.fading_db(rng, (k,)), rng)
+        return idx, out
 
 
 @dataclass(frozen=True)

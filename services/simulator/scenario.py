@@ -276,7 +276,13 @@ def _frames(scenario: Scenario) -> Iterator[list[_Frame]]:
             if got is None:
                 continue
             t_ms, st, idx, rssi = got
-            order = np.argsort(np.where(np.isnan(rssi), np.inf, -rssi), axis=1, kind="stable")
+            heard = ~np.isnan(rssi)
+            count = heard.sum(axis=1)
+            cols = heard.any(axis=0)  # drop the sensors nobody heard in this window
+            idx, rssi = idx[cols], rssi[:, cols]
+            order = np.argsort(np.where(heard[:, cols], -rssi, np.inf), axis=1, kind="stable")
+            width = int(count.max()) if len(count) else 0
+            order = order[:, :width]
             frames.append(
                 _Frame(
                     run.vehicle,
@@ -285,7 +291,7 @@ def _frames(scenario: Scenario) -> Iterator[list[_Frame]]:
                     st,
                     idx[order],
                     np.take_along_axis(rssi, order, axis=1),
-                    np.sum(~np.isnan(rssi), axis=1).tolist(),
+                    count.tolist(),
                 )
             )
             run.seq += len(t_ms)
@@ -315,44 +321,39 @@ def simulate_payloads(scenario: Scenario) -> Iterator[tuple[int, Kind, dict[str,
             yield t, kind, payload
 
 
-_Q_BITS = 20  # reading cache key: sensor index << 20 | (RSSI / resolution + 2^19)
+class _QuantizedJson(dict[int, bytes]):
+    """``<RSSI>}``: the JSON of a quantized RSSI ``q * resolution`` closing its reading."""
 
-
-class _ReadingJson(dict[int, bytes]):
-    """The JSON of each (sensor, quantized RSSI) reading, computed once."""
-
-    def __init__(self, sensor_ids: Sequence[str], resolution_db: float) -> None:
+    def __init__(self, resolution_db: float) -> None:
         super().__init__()
-        self._ids, self._res = sensor_ids, resolution_db
+        self._res = resolution_db
 
     def __missing__(self, key: int) -> bytes:
-        if len(self) >= 1 << 18:  # many sensors: keep memory bounded
-            self.clear()
-        sensor, q = key >> _Q_BITS, (key & ((1 << _Q_BITS) - 1)) - (1 << (_Q_BITS - 1))
-        b = self[key] = orjson.dumps({"sensor": self._ids[sensor], "rssi_dbm": q * self._res})
+        b = self[key] = orjson.dumps(key * self._res) + b"}"
         return b
 
 
 def simulate_json(scenario: Scenario) -> Iterator[tuple[int, Kind, bytes]]:
     """``(t_ms, kind, payload JSON)``: the bytes ``orjson`` writes for ``simulate_payloads``.
 
-    The fast path for trace files: each distinct (sensor, quantized RSSI) reading is
-    encoded once, instead of one dict per reading.
+    The fast path for trace files: a reading is joined from the cached JSON of its sensor
+    and of its quantized value instead of building and encoding one dict per reading.
     """
     ids = [s.id for s in scenario.site.sensors]
     res = scenario.radio.resolution_db
-    cache = _ReadingJson(ids, res)
     dumps = orjson.dumps
+    heads = [b'{"sensor":' + dumps(i) + b',"rssi_dbm":' for i in ids]
+    values = _QuantizedJson(res)
     for frames in _frames(scenario):
         batch: list[tuple[int, int, Kind, bytes]] = []
         for f in frames:
             n = f.vehicle.index
             truths = f.truth_payloads(scenario.start_ms)
-            if res <= 0:  # unquantized: no cache
+            if res <= 0:  # unquantized: encode the dicts
                 reps = [dumps(p) for p in f.rssi_payloads(scenario.start_ms, ids)]
             else:
-                q = np.round(np.nan_to_num(f.rssi) / res).astype(np.int64)
-                keys = ((f.sensors << _Q_BITS) + (q + (1 << (_Q_BITS - 1)))).tolist()
+                cols = f.sensors.tolist()
+                qs = np.round(np.nan_to_num(f.rssi) / res).astype(np.int64).tolist()
                 head = (
                     b'{"v":1,"station":'
                     + dumps(f.vehicle.station_id)
@@ -360,16 +361,15 @@ def simulate_json(scenario: Scenario) -> Iterator[tuple[int, Kind, bytes]]:
                     + dumps(f.vehicle.vehicle_id)
                     + b',"seq":'
                 )
-                reps = [
-                    b'%s%d,"ts_ms":%d,"readings":[%s]}'
-                    % (
-                        head,
-                        f.seq0 + k,
-                        scenario.start_ms + t,
-                        b",".join([cache[x] for x in keys[k][:h]]),
+                reps = []
+                for k, (t, h) in enumerate(zip(f.t_ms, f.heard, strict=True)):
+                    readings = b",".join(
+                        [heads[c] + values[q] for c, q in zip(cols[k][:h], qs[k][:h], strict=True)]
                     )
-                    for k, (t, h) in enumerate(zip(f.t_ms, f.heard, strict=True))
-                ]
+                    reps.append(
+                        b'%s%d,"ts_ms":%d,"readings":[%s]}'
+                        % (head, f.seq0 + k, scenario.start_ms + t, readings)
+                    )
             for t, rep, truth in zip(f.t_ms, reps, truths, strict=True):
                 batch.append((t, n, "rssi", rep))
                 batch.append((t, n, "truth", dumps(truth)))

@@ -19,14 +19,17 @@ are the exact integrals of ``dx/ds = cos psi``, ``dy/ds = sin psi``. The segment
 - coordinated turn: ``a = 0``, constant speed and turn rate ``omega = kappa v``, the
   motion of the study's nearly-coordinated-turn model (state ``[x vx y vy omega]``);
 - speed change: ``a != 0`` (on a straight or an arc);
-- stop: ``v0 = 0, a = 0``, a dwell in place.
+- stop: ``v0 = 0, a = 0``, a dwell in place; a turnaround (at a dead end) is a stop whose
+  heading turns at a constant rate ``spin``: ``psi(tau) = psi0 + spin tau``, ``omega = spin``.
 
 Along a site's roads, a route is a chain of road traversals sharing junctions. Its
 polyline is rounded at every vertex by a circular fillet: for a deflection ``theta``
 between the incoming and outgoing directions the arc has radius ``R`` and tangent length
 ``l = R tan(|theta|/2)`` on either side of the vertex. ``R = v^2 / a_lat`` from the cruise
 speed and a lateral acceleration limit (or a given radius), reduced if the tangent would
-not fit into half of the neighbouring polyline edges. On an arc the speed is limited to
+not fit into half of the neighbouring polyline edges (the whole edge at either end of the
+route). Where the route doubles back (a U-turn at a dead end) it is cut in two: the vehicle
+brakes to a halt, turns round on the spot and drives back. On an arc the speed is limited to
 ``sqrt(a_lat R)``; the speed profile is then planned over the pieces (lines and arcs) with
 a forward pass (acceleration limit) and a backward pass (deceleration limit) on the
 junction speeds, and inside each piece accelerate / cruise / decelerate phases. The
@@ -147,7 +150,10 @@ class Segment:
 
     def end_pose(self) -> tuple[float, float, float]:
         """``(x_m, y_m, heading_rad)`` at the end of the segment."""
-        return _advance1(self.x0_m, self.y0_m, self.heading0_rad, self.curvature_1pm, self.length_m)
+        x, y, h = _advance1(
+            self.x0_m, self.y0_m, self.heading0_rad, self.curvature_1pm, self.length_m
+        )
+        return x, y, h + self.spin_radps * self.duration_s
 
 
 @dataclass(frozen=True)

@@ -88,6 +88,7 @@ def track_file(
     motion: str = "kf1d",
     strongest_k: int | None = None,
     batch_ms: int = 50,
+    self_calibrate: bool = False,
     errors: ErrorSink | None = None,
     config: TrackerConfig | None = None,
 ) -> dict[str, int]:
@@ -107,6 +108,7 @@ def track_file(
             road=cast(RoadMode, road),
             motion=cast(Motion, motion),
             strongest_k=strongest_k,
+            self_calibrate=self_calibrate,
         )
     except ValueError as exc:
         raise OfflineError(str(exc)) from exc

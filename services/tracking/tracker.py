@@ -33,6 +33,8 @@ import numpy.typing as npt
 from services.tracking.filters import BatchedIMM, BatchedKF1D, IMMParams
 from services.tracking.lifecycle import Lifecycle, LifecycleParams, TrackRecord
 from services.tracking.localization import (
+    ChannelFit,
+    OnlineChannelCalibrator,
     RoadNetwork,
     ml_fix,
     range_multilateration,
@@ -43,7 +45,14 @@ from services.tracking.localization import (
 from shared.contracts import RssiReport, TrackEstimate
 from shared.site import Channel, Site
 
-__all__ = ["FixBatch", "Tracker", "TrackerConfig"]
+__all__ = [
+    "FixBatch",
+    "Tracker",
+    "TrackerConfig",
+    "channel_from_fit",
+    "channel_insensitive_config",
+    "make_calibrator",
+]
 
 FloatArray = npt.NDArray[np.float64]
 Positioning = Literal["ml", "wapm", "wapm-study", "multilat"]
@@ -68,6 +77,9 @@ class TrackerConfig:
     init_speed_sigma_mps: float = 12.0
     init_omega_sigma_radps: float = 0.3
     lifecycle: LifecycleParams = field(default_factory=LifecycleParams)
+    self_calibrate: bool = False
+    calibrate_every: int = 100
+    calibration_min_readings: int = 1000
 
     def __post_init__(self) -> None:
         if self.motion == "kf1d" and self.road == "none":
@@ -91,6 +103,43 @@ class FixBatch:
     tangent: FloatArray  # (k, 2) unit tangent of the road at the fix
 
 
+def channel_insensitive_config(lifecycle: LifecycleParams | None = None) -> TrackerConfig:
+    """Linear-power WAPM, road projection and a 1-D KF: positions that need no P0 or gamma."""
+    return TrackerConfig(
+        positioning="wapm",
+        road="project",
+        motion="kf1d",
+        lifecycle=lifecycle or LifecycleParams(),
+    )
+
+
+def make_calibrator(
+    site: Site, network: RoadNetwork, min_readings: int = 1000
+) -> OnlineChannelCalibrator:
+    """The online fit of P0, gamma and per-sensor offsets (offsets shrunk towards 0, 2 dB)."""
+    ch = site.channel
+    return OnlineChannelCalibrator(
+        site.sensor_xy,
+        ch.antenna_height_m,
+        p0_dbm=site.sensor_p0_dbm,
+        gamma=ch.gamma,
+        sigma_db=max(ch.shadowing_db, 1.0),
+        network=network,
+        per_sensor=True,
+        offset_prior_db=2.0,
+        min_readings=min_readings,
+        # with per-sensor offsets the common level is uncertain to about 2 dB / sqrt(n):
+        # judge convergence on 1 dB (the per-sensor P0 are what positioning uses)
+        tol_p0_db=1.0,
+    )
+
+
+def channel_from_fit(site: Site, fit: ChannelFit) -> tuple[Channel, FloatArray]:
+    """The site's channel with a fitted P0 and gamma, and the fitted per-sensor P0."""
+    channel = site.channel.model_copy(update={"p0_dbm": fit.p0_dbm, "gamma": fit.gamma})
+    return channel, fit.sensor_p0_dbm(len(site.sensors))
+
+
 class Tracker:
     """Tracks every vehicle of a site from its RSSI reports."""
 
@@ -104,6 +153,11 @@ class Tracker:
         self._p0 = np.array(site.sensor_p0_dbm, dtype=float)
         self._imm = BatchedIMM(self.imm_params, capacity=256)
         self._kf1d = BatchedKF1D(self.config.sigma_1d_mps2, capacity=256)
+        self._shadow: Tracker | None = None
+        self._calibrator: OnlineChannelCalibrator | None = None
+        self._since_refit = 0
+        if self.config.self_calibrate:
+            self._start_calibration()
 
     # -- configuration -------------------------------------------------------------------
 
@@ -124,6 +178,52 @@ class Tracker:
         """Use another channel from now on (for example a self-calibrated one)."""
         self.channel = channel
         self._p0 = np.full(len(self.site.sensors), channel.p0_dbm) if p0_dbm is None else p0_dbm
+
+    # -- self-calibration ----------------------------------------------------------------
+
+    def _start_calibration(self) -> None:
+        """Track in parallel with a channel-insensitive pipeline and refit the channel from it.
+
+        Linear-power WAPM, road projection and a 1-D KF use only the order and ratios of the
+        readings, not P0 or gamma; their positions, paired with the reports, feed an online
+        least-squares fit of P0, gamma and each sensor's offset. Once two successive refits
+        agree (``OnlineChannelCalibrator.converged``) the tracker positions with the fit.
+        """
+        self._shadow = Tracker(self.site, channel_insensitive_config(self.config.lifecycle))
+        self._calibrator = make_calibrator(
+            self.site, self.network, self.config.calibration_min_readings
+        )
+
+    @property
+    def sensor_p0_dbm(self) -> FloatArray:
+        """The per-sensor P0 positioning uses now."""
+        return self._p0.copy()
+
+    @property
+    def calibrated(self) -> bool:
+        """Whether positioning now uses a self-calibrated channel."""
+        return self.counters["calibrations_applied"] > 0
+
+    def _calibrate(self, reports: Sequence[RssiReport]) -> None:
+        shadow, cal = self._shadow, self._calibrator
+        if shadow is None or cal is None or not reports:
+            return
+        estimates = shadow.step(reports)
+        if not estimates:
+            return
+        row_of = {(r.vehicle, r.ts_ms): i for i, r in enumerate(reports)}
+        rows = [row_of[(e.vehicle, e.ts_ms)] for e in estimates]
+        rssi = shadow.rssi_matrix([reports[i] for i in rows])
+        cal.add(np.array([[e.x_m, e.y_m] for e in estimates]), rssi)
+        self._since_refit += len(estimates)
+        if self._since_refit < self.config.calibrate_every or cal.n_reports < 50:
+            return
+        self._since_refit = 0
+        fit = cal.refit()
+        self.counters["calibration_refits"] += 1
+        if fit is not None and cal.converged:
+            self.set_channel(*channel_from_fit(self.site, fit))
+            self.counters["calibrations_applied"] += 1
 
     # -- positioning ---------------------------------------------------------------------
 
@@ -226,6 +326,8 @@ class Tracker:
 
     def step(self, reports: Sequence[RssiReport]) -> list[TrackEstimate]:
         """Apply a batch of reports; one estimate per processed report, in batch order."""
+        if self._calibrator is not None:
+            self._calibrate(reports)
         out: list[TrackEstimate | None] = [None] * len(reports)
         pending = list(range(len(reports)))
         while pending:

@@ -182,3 +182,14 @@ def test_online_calibration_without_a_network_and_with_offsets() -> None:
     assert fit is not None and fit.sensor_offsets_db is not None
     assert abs(fit.p0_dbm + 40) < 1.0 and abs(fit.gamma - 2.7) < 0.08
     assert np.sqrt(np.mean((fit.sensor_offsets_db - offsets) ** 2)) < 1.5
+
+
+def test_lost_readings_far_above_the_threshold_are_not_censored() -> None:
+    """Packets lost at short range must not be read as 'below the threshold'."""
+    rng = np.random.default_rng(11)
+    d = rng.uniform(2.0, 60.0, 8000)
+    r = -40.0 - 27.0 * np.log10(d) + rng.normal(0.0, 5.0, d.size)
+    r[r < -95.0] = np.nan
+    r[rng.random(d.size) < 0.10] = np.nan  # 10 % of packets lost anywhere
+    fit = fit_channel(d, r, threshold_dbm=-95.0)
+    assert abs(fit.p0_dbm + 40.0) < 0.6 and abs(fit.gamma - 2.7) < 0.06

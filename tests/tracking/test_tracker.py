@@ -147,3 +147,26 @@ def test_estimates_carry_wgs84_and_local_frame(site: Site, drives: FieldData) ->
     assert est.road == "R1" and est.along_m is not None
     c = np.array(est.cov_xy_m2)
     assert np.allclose(c, c.T) and np.all(np.linalg.eigvalsh(c) > 0)
+
+
+def test_self_calibration_corrects_a_wrong_channel(site: Site) -> None:
+    """Configured P0 3 dB high and gamma 0.3 low; live reports put the channel right."""
+    wrong = site.with_channel(
+        site.channel.model_copy(update={"p0_dbm": site.channel.p0_dbm + 3.0, "gamma": 2.4})
+    )
+    drives = [field_data(site, 10.0, [7], vehicle=v) for v in range(14)]
+    plain = Tracker(wrong)
+    calibrating = Tracker(wrong, TrackerConfig(self_calibrate=True, calibrate_every=50))
+    errors: dict[str, list[float]] = {"plain": [], "calibrating": []}
+    for i, d in enumerate(drives):
+        for name, tracker in (("plain", plain), ("calibrating", calibrating)):
+            steps = d.reports(site, prefix=f"drive{i}", t0_ms=i * 100_000)
+            for k, step in enumerate(steps):
+                for est in tracker.step(step):
+                    if i >= 10:
+                        errors[name].append(
+                            float(np.hypot(est.x_m - d.truth[0, k, 0], est.y_m - d.truth[0, k, 1]))
+                        )
+    assert calibrating.calibrated and not plain.calibrated
+    assert abs(calibrating.channel.gamma - 2.7) < 0.15
+    assert np.mean(errors["calibrating"]) < 0.7 * np.mean(errors["plain"])

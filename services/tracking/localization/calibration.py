@@ -33,7 +33,10 @@ pull. ``sigma_db`` is the MAD scale of the readings the biweight kept. ``cov`` i
 Detection threshold: readings exist only above the receiver threshold, so at long range
 the heard ones are biased strong and a naive fit under-estimates gamma (on the field
 layout by about 0.1). With ``threshold_dbm``, readings passed as NaN with a finite
-distance are *censored* (below the threshold, not missing) and the fit is the censored
+distance are unheard: *censored* (below the threshold) or lost (packets are also lost at
+random, at any range). The loss rate ``p`` is the unheard fraction where the mean is more
+than 3 sigma above the threshold; each unheard reading counts as censored with its
+posterior probability ``(1 - p) Phi(alpha) / (p + (1 - p) Phi(alpha))``, and the fit is the censored
 (Tobit) maximum likelihood, by EM: the E-step replaces each censored reading by
 ``E[r | r < T] = mu - sigma lambda`` with ``alpha = (T - mu) / sigma`` and
 ``lambda = phi(alpha) / Phi(alpha)`` and adds its variance
@@ -222,7 +225,11 @@ def fit_channel(
     min_points: int = 10,
     min_log10_spread: float = 0.1,
 ) -> ChannelFit:
-    """Fit ``rssi = p0 (+ offset) - 10 gamma log10(d)`` robustly; NaN readings are ignored."""
+    """Fit ``rssi = p0 (+ offset) - 10 gamma log10(d)`` robustly; NaN readings are ignored.
+
+    With ``threshold_dbm``, a NaN reading at a finite distance is unheard: below the
+    threshold (censored) or lost; see the module docstring.
+    """
     d_all = np.asarray(d_m, dtype=float).ravel()
     r_all = np.asarray(rssi_dbm, dtype=float).ravel()
     if d_all.shape != r_all.shape:
@@ -258,7 +265,19 @@ def fit_channel(
         fit = _fit_once(d_all[use], r_all[use], sub, *args)
     if not np.any(censored):
         return fit
-    return _fit_tobit(d_all, r_all, keep, censored, sensor_all, threshold_dbm, fit, *args)
+    # packets are also lost at random: estimate the loss rate where the mean is far above
+    # the threshold (there, an unheard reading is a loss, never a weak one)
+    p0s = fit.sensor_p0_dbm(ns) if sensor_all is not None else np.array([fit.p0_dbm])
+    base = p0s[sensor_all] if sensor_all is not None else p0s[0]
+    finite_d = np.isfinite(d_all)
+    mean = base - 10.0 * fit.gamma * np.log10(np.where(finite_d, d_all, 1.0))
+    strong = finite_d & (mean > threshold_dbm + 3.0 * fit.sigma_db)
+    n_strong = int(strong.sum())
+    p_loss = float(np.sum(strong & censored)) / n_strong if n_strong >= 50 else 0.0
+    p_loss = min(p_loss, 0.9)
+    return _fit_tobit(
+        d_all, r_all, keep, censored, sensor_all, threshold_dbm, fit, *args, p_loss=p_loss
+    )
 
 
 def _fit_tobit(
@@ -275,8 +294,10 @@ def _fit_tobit(
     passes: int,
     min_points: int,
     min_log10_spread: float,
+    *,
+    p_loss: float = 0.0,
 ) -> ChannelFit:
-    """Censored (Tobit) maximum likelihood by EM: unheard readings are below the threshold."""
+    """Censored (Tobit) maximum likelihood by EM; an unheard reading is censored or lost."""
     use = heard | censored
     x = -10.0 * np.log10(d[use])
     y = np.where(heard[use], r[use], 0.0)
@@ -294,16 +315,24 @@ def _fit_tobit(
         yc = y.copy()
         yc[cen] = mu[cen] - sigma * lam
         vc = sigma**2 * np.maximum(1.0 - alpha * lam - lam * lam, 0.0)
+        # posterior probability that an unheard reading is censored rather than lost
+        below = np.exp(_norm_logcdf(alpha))
+        pi_c = (1.0 - p_loss) * below / np.maximum(p_loss + (1.0 - p_loss) * below, 1e-300)
         e = y - mu
+        w = np.ones(x.size)
         if robust:  # robust weights only where truncation cannot skew the residuals
             bw = _robust_weights("biweight", e, sigma)
             w = np.where(cen | (mu - threshold_dbm < 3.0 * sigma), 1.0, bw)
+        w[cen] = pi_c
         ridge = 0.0 if ridge_scale is None else ridge_scale * sigma**2
         p0n, gn, offsets, cov = _solve(x, yc, w, sen, n_sensors, ridge)
         mun = p0n + gn * x + (0.0 if offsets is None or sen is None else offsets[sen])
         eh = (y - mun)[~cen]
-        s2 = np.sum(np.minimum(eh * eh, 9.0 * sigma**2)) + np.sum((yc - mun)[cen] ** 2 + vc)
-        sigma_n = float(np.sqrt(s2 / max(x.size - n_par, 1)))
+        s2 = np.sum(np.minimum(eh * eh, 9.0 * sigma**2)) + np.sum(
+            pi_c * ((yc - mun)[cen] ** 2 + vc)
+        )
+        n_eff = float(np.sum(~cen) + np.sum(pi_c))
+        sigma_n = float(np.sqrt(s2 / max(n_eff - n_par, 1.0)))
         done = abs(p0n - p0) < 1e-6 and abs(gn - g) < 1e-7 and abs(sigma_n - sigma) < 1e-6
         p0, g, sigma = float(p0n), float(gn), sigma_n
         if done:

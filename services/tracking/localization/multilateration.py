@@ -15,8 +15,8 @@ anchor),
 
 a step is kept where it lowers ``C`` (``lambda /= 3``) and refused otherwise
 (``lambda *= 10``); every 2 x 2 system is solved in closed form. The start is the
-linear-power WAPM fix of the strongest ``k_start`` readings. The covariance is the
-inverse Fisher information at the solution,
+linear-power WAPM fix of the ``k_start`` readings strongest relative to their sensor's
+P0. The covariance is the inverse Fisher information at the solution,
 
     P = sigma^2 (J' J)^-1,
 
@@ -88,7 +88,6 @@ from services.tracking.localization.wapm import (
     BoolArray,
     Fixes,
     IntArray,
-    linear_wapm_xy,
     wapm_fix,
 )
 
@@ -299,6 +298,23 @@ def _lm_block(
     return x, y, nrm_all
 
 
+def _start_xy(hd: _Heard, k: int) -> FloatArray:
+    """Linear-power WAPM of the ``k`` strongest readings relative to P0 (0 if none heard)."""
+    key = np.where(hd.w > 0, hd.r0, -np.inf)
+    ax, ay = hd.ax, hd.ay
+    if 0 < k < key.shape[0]:
+        idx = np.argpartition(-key, k - 1, axis=0)[:k]
+        key = np.take_along_axis(key, idx, axis=0)
+        ax = np.take_along_axis(ax, idx, axis=0)
+        ay = np.take_along_axis(ay, idx, axis=0)
+    top = key.max(axis=0, initial=-np.inf)
+    with np.errstate(invalid="ignore"):
+        wts = np.exp((key - np.where(np.isfinite(top), top, 0.0)) * (LN10 / 10.0))
+    total = wts.sum(axis=0)
+    safe = np.where(total > 0, total, 1.0)
+    return np.column_stack([(wts * ax).sum(axis=0) / safe, (wts * ay).sum(axis=0) / safe])
+
+
 def ml_fix(
     rssi: npt.ArrayLike,
     anchors: npt.ArrayLike,
@@ -319,12 +335,7 @@ def ml_fix(
     hd = _compact(rssi, anchors, p0)
     n = hd.n_used.shape[0]
     hd_cols = np.asarray(anchors).shape[0]
-    if x0 is None:
-        r = np.asarray(rssi, dtype=float).reshape(n, hd_cols)
-        p = linear_wapm_xy(r, np.asarray(anchors, dtype=float), k_start)
-        p[~np.isfinite(p)] = 0.0
-    else:
-        p = np.array(x0, dtype=float).reshape(n, 2)
+    p = _start_xy(hd, k_start) if x0 is None else np.array(x0, dtype=float).reshape(n, 2)
     x, y = p[:, 0].copy(), p[:, 1].copy()
     cost, a11, a12, a22 = (np.zeros(n) for _ in range(4))
     h2 = h_m * h_m
