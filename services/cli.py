@@ -92,8 +92,12 @@ def track(
     strongest: Annotated[int | None, typer.Option(help="Use the k strongest readings")] = None,
     batch_ms: Annotated[int, typer.Option(help="Reports within this window form a batch")] = 50,
     self_calibrate: Annotated[
-        bool, typer.Option(help="Refit P0, gamma and sensor offsets from the reports")
-    ] = False,
+        bool,
+        typer.Option(
+            "--self-calibrate/--no-self-calibrate",
+            help="Refit P0, gamma and sensor offsets from the reports as they come",
+        ),
+    ] = True,
 ) -> None:
     """Track vehicles offline: the same code the tracking service runs."""
     from services.tracking.offline import OfflineError, track_file

@@ -322,7 +322,12 @@ def track_field(
     data: FieldData,
     channels: Sequence[tuple[Channel, FloatArray]] | None = None,
 ) -> FloatArray:
-    """Positions ``(R, T, 2)`` of the production tracker (NaN where it gave none)."""
+    """Positions ``(R, T, 2)`` of the production tracker (NaN where it gave none).
+
+    Each run is a drive through its own draw of the channel, so the runs never share a
+    self-calibration: a calibrated channel comes per run in ``channels``.
+    """
+    cfg = replace(cfg, self_calibrate=False)
     R, T = data.truth.shape[:2]
     xy = np.full((R, T, 2), np.nan)
     if channels is None:

@@ -345,12 +345,13 @@ def simulate_json(scenario: Scenario) -> Iterator[tuple[int, Kind, bytes]]:
     heads = [b'{"sensor":' + dumps(i) + b',"rssi_dbm":' for i in ids]
     values = _QuantizedJson(res)
     for frames in _frames(scenario):
-        batch: list[tuple[int, int, Kind, bytes]] = []
+        batch: list[tuple[int, int, Kind, bytes | dict[str, Any]]] = []
         for f in frames:
             n = f.vehicle.index
             truths = f.truth_payloads(scenario.start_ms)
-            if res <= 0:  # unquantized: encode the dicts
-                reps = [dumps(p) for p in f.rssi_payloads(scenario.start_ms, ids)]
+            reps: list[bytes | dict[str, Any]]
+            if res <= 0:  # unquantized: the dicts, encoded when yielded
+                reps = list(f.rssi_payloads(scenario.start_ms, ids))
             else:
                 cols = f.sensors.tolist()
                 qs = np.round(np.nan_to_num(f.rssi) / res).astype(np.int64).tolist()
@@ -372,10 +373,11 @@ def simulate_json(scenario: Scenario) -> Iterator[tuple[int, Kind, bytes]]:
                     )
             for t, rep, truth in zip(f.t_ms, reps, truths, strict=True):
                 batch.append((t, n, "rssi", rep))
-                batch.append((t, n, "truth", dumps(truth)))
+                batch.append((t, n, "truth", truth))
         batch.sort(key=lambda r: (r[0], r[1]))
         for t, _, kind, payload in batch:
-            yield t, kind, payload
+            # truths are encoded only now: orjson's output keeps a 4 KiB buffer each
+            yield t, kind, payload if isinstance(payload, bytes) else dumps(payload)
 
 
 def simulate(scenario: Scenario) -> Iterator[tuple[int, Kind, BaseModel]]:

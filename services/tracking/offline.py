@@ -88,7 +88,7 @@ def track_file(
     motion: str = "kf1d",
     strongest_k: int | None = None,
     batch_ms: int = 50,
-    self_calibrate: bool = False,
+    self_calibrate: bool = True,
     errors: ErrorSink | None = None,
     config: TrackerConfig | None = None,
 ) -> dict[str, int]:

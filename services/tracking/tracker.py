@@ -69,15 +69,15 @@ class TrackerConfig:
     motion: Motion = "kf1d"
     strongest_k: int | None = None
     imm: IMMParams = field(default_factory=IMMParams)
-    sigma_1d_mps2: float = 0.5
+    sigma_1d_mps2: float = 1.0
     across_road_m: float = 1.5
-    fix_var_scale: float = 8.0
+    fix_var_scale: float = 4.0
     candidate_road_m: float = 25.0
     road_snap_m: float = 25.0
     init_speed_sigma_mps: float = 12.0
     init_omega_sigma_radps: float = 0.3
     lifecycle: LifecycleParams = field(default_factory=LifecycleParams)
-    self_calibrate: bool = False
+    self_calibrate: bool = True
     calibrate_every: int = 100
     calibration_min_readings: int = 1000
 
@@ -110,6 +110,7 @@ def channel_insensitive_config(lifecycle: LifecycleParams | None = None) -> Trac
         road="project",
         motion="kf1d",
         lifecycle=lifecycle or LifecycleParams(),
+        self_calibrate=False,
     )
 
 
@@ -128,6 +129,8 @@ def make_calibrator(
         per_sensor=True,
         offset_prior_db=2.0,
         min_readings=min_readings,
+        # reports are stored densely (one column per sensor): bound the memory on big sites
+        capacity=max(200, min(5000, 10_000_000 // max(len(site.sensors), 1))),
         # with per-sensor offsets the common level is uncertain to about 2 dB / sqrt(n):
         # judge convergence on 1 dB (the per-sensor P0 are what positioning uses)
         tol_p0_db=1.0,

@@ -155,7 +155,7 @@ def test_self_calibration_corrects_a_wrong_channel(site: Site) -> None:
         site.channel.model_copy(update={"p0_dbm": site.channel.p0_dbm + 3.0, "gamma": 2.4})
     )
     drives = [field_data(site, 10.0, [7], vehicle=v) for v in range(14)]
-    plain = Tracker(wrong)
+    plain = Tracker(wrong, TrackerConfig(self_calibrate=False))
     calibrating = Tracker(wrong, TrackerConfig(self_calibrate=True, calibrate_every=50))
     errors: dict[str, list[float]] = {"plain": [], "calibrating": []}
     for i, d in enumerate(drives):
