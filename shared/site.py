@@ -18,7 +18,7 @@ The local frame is an azimuthal equidistant projection centred on the origin: ``
 
 from __future__ import annotations
 
-import json
+import math
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -26,6 +26,7 @@ from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
+import orjson
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from pyproj import Transformer
 
@@ -262,8 +263,21 @@ def _coords(geom: dict[str, Any], kind: str, where: str) -> FloatArray:
         raise SiteError(
             f"{where}: geometry.type: a {kind} must be a {_GEOMETRY[kind]}, not {gtype}"
         )
+    raw = geom.get("coordinates")
+    if _GEOMETRY[kind] == "Point" and isinstance(raw, list) and 2 <= len(raw) <= 3:
+        # fast path (a city has tens of thousands of sensors): plain floats
+        try:
+            lon, lat = float(raw[0]), float(raw[1])
+        except (TypeError, ValueError) as exc:
+            raise SiteError(f"{where}: geometry.coordinates: {exc}") from exc
+        if not (math.isfinite(lon) and math.isfinite(lat)):
+            raise SiteError(f"{where}: geometry.coordinates: expected finite [lon, lat] positions")
+        if abs(lon) > 180 or abs(lat) > 90:
+            raise SiteError(f"{where}: geometry.coordinates: outside WGS84 lon/lat range")
+        return np.array([[lon, lat]])
     try:
-        raw = geom["coordinates"]
+        if raw is None:
+            raise KeyError("coordinates")
         if kind == "zone":
             raw = raw[0]
         arr = np.asarray(raw, dtype=float)
@@ -300,6 +314,7 @@ def parse_site(doc: Any) -> Site:
     panels: list[Panel] = []
     seen: dict[tuple[str, str], str] = {}
     spots: dict[str, str] = {}
+    parsed: list[tuple[str, Any, FloatArray, str]] = []
     for i, feature in enumerate(features):
         where = _where(i, feature)
         if not isinstance(feature, dict) or feature.get("type") != "Feature":
@@ -320,9 +335,16 @@ def parse_site(doc: Any) -> Site:
         geom = feature.get("geometry")
         if not isinstance(geom, dict):
             raise SiteError(f"{where}: geometry: must be an object")
-        ll = _coords(geom, kind, where)
-        x, y = frame.to_local(ll[:, 0], ll[:, 1])
-        xy = np.column_stack([x, y])
+        parsed.append((kind, p, _coords(geom, kind, where), where))
+    # one projection call for every coordinate of the file
+    if parsed:
+        all_ll = np.concatenate([ll for _, _, ll, _ in parsed])
+        all_x, all_y = frame.to_local(all_ll[:, 0], all_ll[:, 1])
+        all_xy = np.column_stack([np.atleast_1d(all_x), np.atleast_1d(all_y)])
+    start = 0
+    for kind, p, ll, where in parsed:
+        xy = all_xy[start : start + len(ll)].copy()
+        start += len(ll)
         xy.setflags(write=False)
         if kind == "sensor":
             if p.spot in spots:
@@ -337,8 +359,8 @@ def parse_site(doc: Any) -> Site:
                     p.zone,
                     float(ll[0, 1]),
                     float(ll[0, 0]),
-                    float(x[0]),
-                    float(y[0]),
+                    float(xy[0, 0]),
+                    float(xy[0, 1]),
                     p.p0_dbm,
                 )
             )
@@ -349,7 +371,7 @@ def parse_site(doc: Any) -> Site:
         elif kind == "zone":
             zones.append(Zone(p.id, p.name, xy))
         else:
-            panels.append(Panel(p.id, p.name or p.id, float(x[0]), float(y[0]), p.zones))
+            panels.append(Panel(p.id, p.name or p.id, float(xy[0, 0]), float(xy[0, 1]), p.zones))
     zone_ids = {z.id for z in zones}
     for i, feature in enumerate(features):
         props = feature["properties"]
@@ -384,10 +406,10 @@ def load_site(path: str | Path) -> Site:
     """Load a site file; a bad file raises ``SiteError`` naming the feature and field."""
     path = Path(path)
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
+        doc = orjson.loads(path.read_bytes())
     except FileNotFoundError as exc:
         raise SiteError(f"{path}: no such site file") from exc
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+    except orjson.JSONDecodeError as exc:
         raise SiteError(f"{path}: not valid JSON: {exc}") from exc
     try:
         return parse_site(doc)

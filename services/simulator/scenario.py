@@ -23,8 +23,9 @@ per station; the first report comes a random phase in ``[0, period)`` after the 
 start, then one every period (plus jitter in ``[-jitter, +jitter]``), while the trajectory
 lasts. The RSSI is evaluated at the vehicle's position at ``ts_ms``. Readings are sorted
 strongest first and quantized to 0.5 dB (``RadioChannel.resolution_db``) as base-station
-firmware reports them. A window in which nothing was heard gives a report with no
-readings.
+firmware reports them, at most ``max_readings`` of them (the strongest; 32 by default: a
+bounded report, whatever the density of sensors around the vehicle). A window in which
+nothing was heard gives a report with no readings.
 """
 
 from __future__ import annotations
@@ -109,6 +110,7 @@ class Scenario:
     start_ms: int = DEFAULT_START_MS
     seed: int = 0
     duration_s: float | None = None  # reports only before this offset
+    max_readings: int | None = 32  # a report carries at most the strongest this many
 
     def __post_init__(self) -> None:
         if self.report_period_s <= 0:
@@ -119,6 +121,8 @@ class Scenario:
             raise ValueError("vehicle indices must be unique")
         if any(v.index < 0 for v in self.vehicles):
             raise ValueError("vehicle indices must be >= 0")
+        if self.max_readings is not None and self.max_readings < 1:
+            raise ValueError("max_readings must be >= 1")
 
     @property
     def radio(self) -> RadioChannel:
@@ -278,6 +282,8 @@ def _frames(scenario: Scenario) -> Iterator[list[_Frame]]:
             t_ms, st, idx, rssi = got
             heard = ~np.isnan(rssi)
             count = heard.sum(axis=1)
+            if scenario.max_readings is not None:
+                np.minimum(count, scenario.max_readings, out=count)
             cols = heard.any(axis=0)  # drop the sensors nobody heard in this window
             idx, rssi = idx[cols], rssi[:, cols]
             order = np.argsort(np.where(heard[:, cols], -rssi, np.inf), axis=1, kind="stable")
@@ -446,6 +452,11 @@ def simulate_arrays(
         t_ms, _, idx, block = got
         rssi[row : row + len(t_ms), idx] = block
         row += len(t_ms)
+    cap = scen.max_readings
+    if cap is not None and n > cap:
+        # as in the reports: only the strongest ``cap`` readings are kept
+        weakest = np.argsort(np.where(np.isnan(rssi), np.inf, -rssi), axis=1)[:, cap:]
+        np.put_along_axis(rssi, weakest, np.nan, axis=1)
     t_s = run.t_ms / 1000.0
     return SimulatedArrays(
         run.t_ms,

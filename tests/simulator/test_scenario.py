@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections import defaultdict
 from functools import cache
 from pathlib import Path
@@ -180,3 +181,18 @@ def test_city_scenario_speeds_stops_and_routes() -> None:
     assert min(vmax) >= 5 / 3.6 - 1e-9 and max(vmax) <= 40 / 3.6 + 1e-9
     assert stopped >= 5
     assert min(starts) >= 0 and max(starts) <= 40 and len(set(starts)) == 30
+
+
+def test_reports_carry_at_most_the_strongest_max_readings() -> None:
+    from services.simulator.scenario import random_scenario, simulate
+    from services.sites.grid import generate_grid_for_spots
+    from shared.site import parse_site
+
+    city = parse_site(generate_grid_for_spots(600, seed=1))
+    scen = random_scenario(city, 3, 20.0, seed=2)
+    capped = dataclasses.replace(scen, max_readings=8)
+    sizes = [len(m.readings) for _, k, m in simulate(capped) if k == "rssi"]
+    full = [m for _, k, m in simulate(dataclasses.replace(scen, max_readings=None)) if k == "rssi"]
+    assert max(sizes) == 8 and max(len(m.readings) for m in full) > 8
+    for (_, _kind, m), f in zip((r for r in simulate(capped) if r[1] == "rssi"), full, strict=True):
+        assert [r.sensor for r in m.readings] == [r.sensor for r in f.readings][:8]
