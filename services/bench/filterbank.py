@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from services.tracking.filters import BatchedIMM, BatchedKF1D, IMMParams
+from services.tracking.filters import BatchedIMM, BatchedKF1D, IMMParams, initial_state
 
 __all__ = [
     "BankRun",
@@ -67,20 +67,12 @@ def run_bank(
     first = np.argmax(valid, axis=1)
     if not np.all(valid[np.arange(n_runs), first]):
         raise ValueError("every run needs at least one valid measurement")
-    k0 = int(first.max())
-    # runs start together: step 0 initiates on the first measurement of each run
-    x0 = np.zeros((n_runs, 5))
-    P0 = np.zeros((n_runs, 5, 5))
-    zf = z[np.arange(n_runs), first]
-    Rf = R[np.arange(n_runs), first]
-    x0[:, 0], x0[:, 2] = zf[:, 0], zf[:, 1]
-    P0[:, 0, 0], P0[:, 2, 2] = Rf[:, 0, 0], Rf[:, 1, 1]
-    P0[:, 0, 2] = P0[:, 2, 0] = Rf[:, 0, 1]
-    P0[:, 1, 1] = P0[:, 3, 3] = init_speed_sigma**2
-    P0[:, 4, 4] = init_omega_sigma**2
     if np.any(first != first[0]):
         raise ValueError("runs must start on the same step")
-    del k0
+    # runs start together: step 0 initiates on the first measurement of each run
+    zf = z[np.arange(n_runs), first]
+    Rf = R[np.arange(n_runs), first]
+    x0, P0 = initial_state(zf, Rf, init_speed_sigma, init_omega_sigma)
     start = int(first[0])
     bank.initiate(idx, x0, P0)
     last_t = t_s[start]

@@ -30,7 +30,7 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from services.tracking.filters import BatchedIMM, BatchedKF1D, IMMParams
+from services.tracking.filters import BatchedIMM, BatchedKF1D, IMMParams, initial_state
 from services.tracking.lifecycle import Lifecycle, LifecycleParams, TrackRecord
 from services.tracking.localization import (
     ChannelFit,
@@ -420,15 +420,7 @@ class Tracker:
         else:
             slots = self._imm.allocate(k)
             z, R = self._road_measurement(fx, rows)
-            x0 = np.zeros((k, 5))
-            x0[:, 0] = z[:, 0]
-            x0[:, 2] = z[:, 1]
-            P0 = np.zeros((k, 5, 5))
-            P0[:, 0, 0] = R[:, 0, 0]
-            P0[:, 0, 2] = P0[:, 2, 0] = R[:, 0, 1]
-            P0[:, 2, 2] = R[:, 1, 1]
-            P0[:, 1, 1] = P0[:, 3, 3] = vs2
-            P0[:, 4, 4] = cfg.init_omega_sigma_radps**2
+            x0, P0 = initial_state(z, R, cfg.init_speed_sigma_mps, cfg.init_omega_sigma_radps)
             self._imm.initiate(slots, x0, P0)
         for r, rep, slot in zip(rows, reports, slots, strict=True):
             rec = self.lifecycle.start(rep.vehicle, int(slot), rep.ts_ms)

@@ -8,6 +8,6 @@
 
 from services.tracking.filters.imm import BatchedIMM, IMMBank
 from services.tracking.filters.kalman1d import BatchedKF1D
-from services.tracking.filters.models import IMMParams
+from services.tracking.filters.models import IMMParams, initial_state
 
-__all__ = ["BatchedIMM", "BatchedKF1D", "IMMBank", "IMMParams"]
+__all__ = ["BatchedIMM", "BatchedKF1D", "IMMBank", "IMMParams", "initial_state"]

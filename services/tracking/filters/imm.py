@@ -65,6 +65,7 @@ import numpy as np
 import numpy.typing as npt
 
 from services.tracking.filters.models import STATE_DIM, IMMParams, ct_coefficients
+from services.tracking.filters.slots import SlotPool, grown
 
 __all__ = ["BatchedIMM", "IMMBank", "pack_covariance", "unpack_covariance"]
 
@@ -399,7 +400,7 @@ class BatchedIMM:
         self._P: FloatArray = np.zeros((m, _NP, cap))
         self._mu: FloatArray = np.zeros((m, cap))
         self._cbar: FloatArray = np.zeros((m, cap))
-        self._used = np.zeros(cap, dtype=bool)
+        self._slots = SlotPool(cap)
 
     # -- slots ---------------------------------------------------------------------------
 
@@ -411,45 +412,25 @@ class BatchedIMM:
     @property
     def capacity(self) -> int:
         """The number of slots currently held (grows on demand)."""
-        return int(self._used.shape[0])
+        return self._slots.capacity
 
     def allocate(self, n: int) -> IntArray:
         """Reserve ``n`` free slots (lowest first); grows the storage if needed."""
-        if n < 0:
-            raise ValueError("n must be >= 0")
-        free = np.flatnonzero(~self._used)
-        if free.shape[0] < n:
-            self._grow(self.capacity + n - free.shape[0])
-            free = np.flatnonzero(~self._used)
-        idx: IntArray = free[:n].astype(np.intp)
-        self._used[idx] = True
+        idx, cap = self._slots.take(n)
+        self._x = grown(self._x, cap)
+        self._P = grown(self._P, cap)
+        self._mu = grown(self._mu, cap)
+        self._cbar = grown(self._cbar, cap)
         return idx
 
     def release(self, idx: npt.ArrayLike) -> None:
         """Free slots for reuse."""
         sel = self._selector(idx)
-        self._used[sel] = False
+        self._slots.used[sel] = False
         self._x[:, :, sel] = 0.0
         self._P[:, :, sel] = 0.0
         self._mu[:, sel] = 0.0
         self._cbar[:, sel] = 0.0
-
-    def _grow(self, need: int) -> None:
-        cap = max(need, 2 * self.capacity)
-        old = self.capacity
-
-        def grown(a: FloatArray) -> FloatArray:
-            out = np.zeros((*a.shape[:-1], cap))
-            out[..., :old] = a
-            return out
-
-        self._x = grown(self._x)
-        self._P = grown(self._P)
-        self._mu = grown(self._mu)
-        self._cbar = grown(self._cbar)
-        used = np.zeros(cap, dtype=bool)
-        used[:old] = self._used
-        self._used = used
 
     def _selector(self, idx: npt.ArrayLike) -> Selector:
         """A slice for a contiguous ascending range of slots, else the index array."""

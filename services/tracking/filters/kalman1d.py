@@ -17,6 +17,8 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
+from services.tracking.filters.slots import SlotPool, grown
+
 __all__ = ["BatchedKF1D"]
 
 FloatArray = npt.NDArray[np.float64]
@@ -33,37 +35,24 @@ class BatchedKF1D:
         cap = max(int(capacity), 1)
         self._x: FloatArray = np.zeros((2, cap))
         self._P: FloatArray = np.zeros((3, cap))
-        self._used = np.zeros(cap, dtype=bool)
+        self._slots = SlotPool(cap)
 
     @property
     def capacity(self) -> int:
         """The number of slots currently held (grows on demand)."""
-        return int(self._used.shape[0])
+        return self._slots.capacity
 
     def allocate(self, n: int) -> IntArray:
         """Reserve ``n`` free slots (lowest first); grows the storage if needed."""
-        if n < 0:
-            raise ValueError("n must be >= 0")
-        free = np.flatnonzero(~self._used)
-        if free.shape[0] < n:
-            old = self.capacity
-            cap = max(old + n - free.shape[0], 2 * old)
-            x = np.zeros((2, cap))
-            x[:, :old] = self._x
-            P = np.zeros((3, cap))
-            P[:, :old] = self._P
-            used = np.zeros(cap, dtype=bool)
-            used[:old] = self._used
-            self._x, self._P, self._used = x, P, used
-            free = np.flatnonzero(~self._used)
-        idx: IntArray = free[:n].astype(np.intp)
-        self._used[idx] = True
+        idx, cap = self._slots.take(n)
+        self._x = grown(self._x, cap)
+        self._P = grown(self._P, cap)
         return idx
 
     def release(self, idx: npt.ArrayLike) -> None:
         """Free slots for reuse."""
         ix = self._index(idx)
-        self._used[ix] = False
+        self._slots.give_back(ix)
         self._x[:, ix] = 0.0
         self._P[:, ix] = 0.0
 

@@ -96,6 +96,7 @@ __all__ = [
     "cv_process_noise_batch",
     "cv_transition_matrix",
     "cv_transition_matrix_batch",
+    "initial_state",
 ]
 
 FloatArray = npt.NDArray[np.float64]
@@ -373,3 +374,24 @@ class IMMParams:
             self.mu0,
             self.models,
         )
+
+
+def initial_state(
+    z: FloatArray, R: FloatArray, speed_sigma_mps: float, omega_sigma_radps: float
+) -> tuple[FloatArray, FloatArray]:
+    """One-point initiation: the position of a first fix, zero velocity and turn rate.
+
+    ``x0 = [z_x, 0, z_y, 0, 0]``; ``P0`` holds the fix covariance ``R`` on the position and
+    ``speed_sigma^2`` / ``omega_sigma^2`` on the velocity components and the turn rate.
+    """
+    k = z.shape[0]
+    x0 = np.zeros((k, STATE_DIM))
+    x0[:, 0] = z[:, 0]
+    x0[:, 2] = z[:, 1]
+    P0 = np.zeros((k, STATE_DIM, STATE_DIM))
+    P0[:, 0, 0] = R[:, 0, 0]
+    P0[:, 0, 2] = P0[:, 2, 0] = R[:, 0, 1]
+    P0[:, 2, 2] = R[:, 1, 1]
+    P0[:, 1, 1] = P0[:, 3, 3] = speed_sigma_mps**2
+    P0[:, 4, 4] = omega_sigma_radps**2
+    return x0, P0

@@ -41,6 +41,7 @@ from services.tracking.filters.models import (
     cv_process_noise,
     cv_transition_matrix,
 )
+from services.tracking.filters.slots import SlotPool
 
 __all__ = ["CoordinatedTurnEKF", "ReferenceBank", "ReferenceIMM"]
 
@@ -189,8 +190,8 @@ class ReferenceBank:
 
     def __init__(self, params: IMMParams, capacity: int = 1024) -> None:
         self._params = params
-        self._tracks: list[ReferenceIMM | None] = [None] * max(int(capacity), 1)
-        self._used = np.zeros(len(self._tracks), dtype=bool)
+        self._slots_in_use = SlotPool(capacity)
+        self._tracks: list[ReferenceIMM | None] = [None] * self._slots_in_use.capacity
 
     @property
     def params(self) -> IMMParams:
@@ -204,25 +205,15 @@ class ReferenceBank:
 
     def allocate(self, n: int) -> IntArray:
         """Reserve ``n`` free slots, lowest first (the same slots as ``BatchedIMM``)."""
-        if n < 0:
-            raise ValueError("n must be >= 0")
-        free = np.flatnonzero(~self._used)
-        if free.shape[0] < n:
-            cap = max(self.capacity + n - free.shape[0], 2 * self.capacity)
-            self._tracks.extend([None] * (cap - self.capacity))
-            used = np.zeros(cap, dtype=bool)
-            used[: self._used.shape[0]] = self._used
-            self._used = used
-            free = np.flatnonzero(~self._used)
-        idx: IntArray = free[:n].astype(np.intp)
-        self._used[idx] = True
+        idx, cap = self._slots_in_use.take(n)
+        self._tracks.extend([None] * (cap - len(self._tracks)))
         return idx
 
     def release(self, idx: npt.ArrayLike) -> None:
         """Free slots for reuse."""
         for i in self._slots(idx):
             self._tracks[i] = None
-            self._used[i] = False
+        self._slots_in_use.give_back(idx)
 
     @staticmethod
     def _slots(idx: npt.ArrayLike) -> list[int]:
