@@ -84,6 +84,48 @@ def _urban(runs: int, seed: int, sigma_z: float = 10.0, legs: int = 6) -> tuple[
     return z, t, R, truth
 
 
+def _known_turn_kf(
+    z: FloatArray, t_s: FloatArray, omega: FloatArray, sigma_z: float, q: float = 0.05
+) -> FloatArray:
+    """A linear KF that is told the true turn rate of every step: the mode-matched bound.
+
+    State ``[x vx y vy]``, the exact coordinated-turn transition for the known ``omega``
+    (the CV one where it is 0), a small white-acceleration noise ``q``. No CV/CT IMM can do
+    better than a filter that knows the manoeuvres; it shows what the data allow.
+    """
+    n_runs, n_steps, _ = z.shape
+    H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+    R = np.eye(2) * sigma_z**2
+    x = np.zeros((n_runs, 4))
+    x[:, 0], x[:, 2] = z[:, 0, 0], z[:, 0, 1]
+    P = np.tile(np.diag([sigma_z**2, 225.0, sigma_z**2, 225.0]), (n_runs, 1, 1))
+    out = np.zeros((n_runs, n_steps, 2))
+    out[:, 0] = z[:, 0]
+    for k in range(1, n_steps):
+        T, w = t_s[k] - t_s[k - 1], omega[k - 1]
+        if abs(w) < 1e-9:
+            F = np.array([[1, T, 0, 0], [0, 1, 0, 0], [0, 0, 1, T], [0, 0, 0, 1.0]])
+        else:
+            sn, cs = np.sin(w * T), np.cos(w * T)
+            F = np.array(
+                [
+                    [1, sn / w, 0, -(1 - cs) / w],
+                    [0, cs, 0, -sn],
+                    [0, (1 - cs) / w, 1, sn / w],
+                    [0, sn, 0, cs],
+                ]
+            )
+        G = np.array([[T * T / 2, 0], [T, 0], [0, T * T / 2], [0, T]])
+        x = x @ F.T
+        P = F @ P @ F.T + q * q * (G @ G.T)
+        K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
+        x = x + np.einsum("rij,rj->ri", K, z[:, k] - x @ H.T)
+        IKH = np.eye(4) - K @ H
+        P = IKH @ P @ np.transpose(IKH, (0, 2, 1)) + K @ R @ np.transpose(K, (0, 2, 1))
+        out[:, k] = x[:, [0, 2]]
+    return out
+
+
 def _kerbside(traj_xy: FloatArray, spacing_m: float = 10.0, offset_m: float = 5.0) -> FloatArray:
     """Sensors every ``spacing_m`` along a path, ``offset_m`` either side."""
     seg = np.diff(traj_xy, axis=0)
@@ -151,6 +193,17 @@ def section_a(runs: int, seed: int, out: Path, console: Console) -> dict[str, An
         }
     best_single = min(rows["KF-CV"]["rmse"], rows["EKF-CT"]["rmse"])
     imm = rows["IMM"]["rmse"]
+    # what limits the IMM: can the data tell the modes apart?
+    traj = urban_trajectory(6)
+    omega = traj.sample(ts).omega_radps
+    turning = np.abs(omega) > 1e-6
+    mu_ct = runs_out["IMM"].mu[:, :, 1]
+    known = fb.rmse_of(_known_turn_kf(zs, ts, omega, 10.0), truth_s, 1)
+    modes = {
+        "mu_ct_turns": float(mu_ct[:, turning].mean()),
+        "mu_ct_straights": float(mu_ct[:, ~turning].mean()),
+        "known_turn_rmse": known,
+    }
     table = Table(
         title=f"(a) study simulation: sigma_z 10 m per axis, {runs} scored runs, "
         f"{tune_runs} tuning runs"
@@ -160,6 +213,11 @@ def section_a(runs: int, seed: int, out: Path, console: Console) -> dict[str, An
     for name, row in rows.items():
         table.add_row(name, f"{row['rmse']:.2f}", f"{row['rmse'] / raw:.3f}", row["params"])
     console.print(table)
+    console.print(
+        f"IMM mode probability of CT: {modes['mu_ct_turns']:.2f} on turns, "
+        f"{modes['mu_ct_straights']:.2f} on straights; a KF told the true turn rate: "
+        f"{known:.2f} m ({known / raw:.3f} of raw)"
+    )
     # shadowing sweep
     sweep: dict[str, list[float]] = {k: [] for k in ("raw", "KF-CV", "EKF-CT", "IMM")}
     sigmas = [2.0, 4.0, 6.0, 8.0, 10.0]
@@ -185,6 +243,7 @@ def section_a(runs: int, seed: int, out: Path, console: Console) -> dict[str, An
     console.print(table)
     _plot_a(out, zs, truth_s, runs_out, sweep, sigmas)
     return {
+        "modes": modes,
         "rows": rows,
         "raw": raw,
         "imm_over_raw": imm / raw,
@@ -672,7 +731,8 @@ def section_d(
             truth_at.setdefault(model.ts_ms // tick_ms, {})[model.vehicle] = (model.x_m, model.y_m)
     flush()
     values = []
-    for tick, tv in truth_at.items():
+    for tick in sorted(truth_at):
+        tv = truth_at[tick]
         ev = est_at.get(tick, {})
         values.append(
             ospa(
@@ -698,8 +758,9 @@ def section_d(
     ax[0].set_xlabel("step")
     ax[0].set_title("IMM: run-averaged NEES / NIS with 95 % bounds")
     ax[0].legend()
-    ax[1].plot(sorted(truth_at), values)
-    ax[1].set_xlabel("time (s)")
+    ticks = sorted(truth_at)
+    ax[1].plot(np.asarray(ticks) - ticks[0] if ticks else ticks, values)
+    ax[1].set_xlabel("time since the first report (s)")
     ax[1].set_ylabel("OSPA (m)")
     ax[1].set_title("tracker OSPA, 8 vehicles")
     fig.tight_layout()
@@ -739,7 +800,15 @@ def _markdown(
         lines.append(
             f"| {name} | {row['rmse']:.2f} | {row['rmse'] / a['raw']:.3f} | {row['params']} |"
         )
+    m = a["modes"]
     lines += [
+        "",
+        f"What limits the IMM here: its mean mode probability of CT is {m['mu_ct_turns']:.2f} on "
+        f"the turns and {m['mu_ct_straights']:.2f} on the straights, so with 10 m noise and "
+        "legs of 9-10 reports the likelihoods hardly tell the modes apart. A KF told the "
+        f"true turn rate of every step reaches {m['known_turn_rmse']:.2f} m "
+        f"({m['known_turn_rmse'] / a['raw']:.3f} of raw): the gap is mode and turn-rate "
+        "detection, not the filters.",
         "",
         "Shadowing sweep (ML fixes from kerbside sensors every 10 m, 5 m either side):",
         "",

@@ -58,6 +58,10 @@ class TrackRecord:
     gated_in_row: int = 0
     updates: int = 0
     road: int = -1  # road index the along-road state refers to (1-D tracking)
+    state_ms: int = -1  # the time the filter state refers to (>= last_ms after coasting)
+
+    def __post_init__(self) -> None:
+        self.state_ms = max(self.state_ms, self.last_ms)
 
 
 class Lifecycle:
@@ -95,6 +99,7 @@ class Lifecycle:
         """Record the outcome of a report applied to a track at ``ts_ms``."""
         p = self.params
         rec.last_ms = ts_ms
+        rec.state_ms = max(rec.state_ms, ts_ms)
         rec.outcomes.append(accepted)
         while len(rec.outcomes) > p.confirm_n:
             rec.outcomes.popleft()

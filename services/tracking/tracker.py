@@ -385,9 +385,8 @@ class Tracker:
             self._continue([reports[admitted[r]] for r in cont_rows], fx, np.array(cont_rows), recs)
         rows = sorted(recs)
         if rows:
-            ests = self._estimates(
-                [reports[admitted[r]] for r in rows], [recs[r] for r in rows], fx, np.array(rows)
-            )
+            stamps = [(reports[admitted[r]].vehicle, reports[admitted[r]].ts_ms) for r in rows]
+            ests = self._estimates(stamps, [recs[r] for r in rows], fx, np.array(rows))
             for r, e in zip(rows, ests, strict=True):
                 results[admitted[r]] = e
         return results
@@ -451,8 +450,12 @@ class Tracker:
             return
         slots = np.array([t.slot for t in tracks], dtype=np.int64)
         dt = np.array(
-            [(rep.ts_ms - t.last_ms) / 1000.0 for rep, t in zip(reports, tracks, strict=True)]
+            [(rep.ts_ms - t.state_ms) / 1000.0 for rep, t in zip(reports, tracks, strict=True)]
         )
+        late = dt < 0.0  # newer than the last update, older than a coasting prediction
+        if np.any(late):
+            self.counters["late_after_coast"] += int(late.sum())
+            dt = np.maximum(dt, 0.0)
         ok = fx.ok[rows].copy()
         if cfg.motion == "kf1d":
             self._switch_roads(tracks, fx, rows, dt)
@@ -517,16 +520,18 @@ class Tracker:
 
     def _estimates(
         self,
-        reports: Sequence[RssiReport],
+        stamps: Sequence[tuple[str, int]],
         tracks: Sequence[TrackRecord],
-        fx: FixBatch,
-        rows: npt.NDArray[np.int64],
+        fx: FixBatch | None = None,
+        rows: npt.NDArray[np.int64] | None = None,
     ) -> list[TrackEstimate]:
+        """Estimates of ``tracks`` stamped ``(vehicle, ts_ms)``; raw fixes need ``fx, rows``."""
         cfg = self.config
-        k = len(rows)
+        k = len(tracks)
         road = np.array([t.road for t in tracks], dtype=np.int64)
         along = np.full(k, np.nan)
         if cfg.motion == "raw":
+            assert fx is not None and rows is not None
             pos = fx.xy[rows]
             vel = np.zeros((k, 2))
             cov = fx.cov[rows]
@@ -564,12 +569,12 @@ class Tracker:
         heading = np.degrees(np.arctan2(vel[:, 0], vel[:, 1])) % 360.0
         ids = self.network.ids
         out = []
-        for j, (rep, rec) in enumerate(zip(reports, tracks, strict=True)):
+        for j, ((vehicle, ts_ms), rec) in enumerate(zip(stamps, tracks, strict=True)):
             c = cov[j]
             out.append(
                 TrackEstimate(
-                    vehicle=rep.vehicle,
-                    ts_ms=rep.ts_ms,
+                    vehicle=vehicle,
+                    ts_ms=ts_ms,
                     lat=float(lat[j]),
                     lon=float(lon[j]),
                     x_m=float(pos[j, 0]),
@@ -587,6 +592,28 @@ class Tracker:
                 )
             )
         return out
+
+    def coast(self, now_ms: int) -> list[TrackEstimate]:
+        """Predict every coasting track to ``now_ms`` (no measurement) and report it."""
+        if self.config.motion == "raw":
+            return []
+        recs = [
+            r
+            for r in self.lifecycle.tracks.values()
+            if r.status == "coasting" and r.slot >= 0 and now_ms > r.state_ms
+        ]
+        if not recs:
+            return []
+        slots = np.array([r.slot for r in recs])
+        dt = np.array([(now_ms - r.state_ms) / 1000.0 for r in recs])
+        if self.config.motion == "kf1d":
+            self._kf1d.predict(slots, dt)
+        else:
+            self._imm.predict(slots, dt)
+            self._imm.skip(slots)
+        for r in recs:
+            r.state_ms = now_ms
+        return self._estimates([(r.vehicle, now_ms) for r in recs], recs)
 
     def tick(self, now_ms: int) -> tuple[list[str], list[str]]:
         """Mark silent tracks coasting and delete long-silent ones; returns their vehicle ids."""

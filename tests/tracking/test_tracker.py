@@ -170,3 +170,27 @@ def test_self_calibration_corrects_a_wrong_channel(site: Site) -> None:
     assert calibrating.calibrated and not plain.calibrated
     assert abs(calibrating.channel.gamma - 2.7) < 0.15
     assert np.mean(errors["calibrating"]) < 0.7 * np.mean(errors["plain"])
+
+
+@pytest.mark.parametrize("motion", ["kf1d", "imm"])
+def test_coasting_tracks_are_predicted_forward_then_resume(
+    site: Site, drives: FieldData, motion: str
+) -> None:
+    cfg = TrackerConfig(motion=motion, self_calibrate=False)  # type: ignore[arg-type]
+    tr = Tracker(site, cfg)
+    t0 = 1_765_533_600_000
+    last = None
+    for k in range(12):
+        out = tr.step([_report("car-1", k, t0 + 1000 * k, _readings(site, drives, 0, k))])
+        last = out[0]
+    assert last is not None and last.status == "confirmed" and last.speed_mps > 1.0
+    assert tr.coast(t0 + 12_000) == []  # not silent long enough yet
+    coasting, _ = tr.tick(t0 + 11_000 + 4_000)
+    assert coasting == ["car-1"]
+    ahead = tr.coast(t0 + 11_000 + 4_000)
+    assert len(ahead) == 1 and ahead[0].status == "coasting" and ahead[0].ts_ms == t0 + 15_000
+    moved = np.hypot(ahead[0].x_m - last.x_m, ahead[0].y_m - last.y_m)
+    assert moved == pytest.approx(4.0 * last.speed_mps, rel=0.35)
+    assert np.trace(np.array(ahead[0].cov_xy_m2)) > np.trace(np.array(last.cov_xy_m2))
+    back = tr.step([_report("car-1", 99, t0 + 16_000, _readings(site, drives, 0, 16))])
+    assert len(back) == 1 and back[0].status != "coasting"
