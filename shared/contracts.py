@@ -26,6 +26,7 @@ __all__ = [
     "TrackStatus",
     "decode",
     "encode",
+    "validate",
 ]
 
 SCHEMA_VERSION = 1
@@ -200,6 +201,11 @@ def decode(kind: type[M], payload: bytes | str) -> M:
         raw = orjson.loads(payload)
     except orjson.JSONDecodeError as exc:
         raise ContractError("malformed_json", str(exc)) from exc
+    return validate(kind, raw)
+
+
+def validate(kind: type[M], raw: object) -> M:
+    """Validate an already parsed JSON value, raising ``ContractError`` with a reason."""
     if not isinstance(raw, dict):
         raise ContractError("not_an_object", f"expected a JSON object, got {type(raw).__name__}")
     try:

@@ -19,7 +19,7 @@ import numpy as np
 import orjson
 
 from services.tracking.tracker import Motion, Positioning, RoadMode, Tracker, TrackerConfig
-from shared.contracts import ContractError, GroundTruth, RssiReport, decode, encode
+from shared.contracts import ContractError, GroundTruth, RssiReport, encode, validate
 from shared.site import Site
 
 __all__ = ["OfflineError", "iter_reports", "score_tracks", "track_file"]
@@ -50,23 +50,17 @@ def iter_reports(
             try:
                 if len(line) > MAX_LINE_BYTES:
                     raise ContractError("oversized", f"{len(line)} bytes")
-                raw = orjson.loads(line)
+                try:
+                    raw = orjson.loads(line)
+                except orjson.JSONDecodeError as exc:
+                    raise ContractError("malformed_json", str(exc)) from exc
                 if isinstance(raw, dict) and raw.get("format") == "parkwise-trace":
                     continue
                 if isinstance(raw, dict) and "kind" in raw and "payload" in raw:
                     if raw["kind"] != "rssi":
                         continue
                     raw = raw["payload"]
-                yield decode(RssiReport, orjson.dumps(raw))
-            except orjson.JSONDecodeError as exc:
-                refused["malformed_json"] += 1
-                if errors is not None:
-                    errors.print(
-                        f"{path}:{lineno}: malformed_json: {exc}",
-                        markup=False,
-                        soft_wrap=True,
-                        highlight=False,
-                    )
+                yield validate(RssiReport, raw)
             except ContractError as exc:
                 refused[exc.reason] += 1
                 if errors is not None:
@@ -76,7 +70,6 @@ def iter_reports(
                         soft_wrap=True,
                         highlight=False,
                     )
-
 
 def track_file(
     site: Site,
