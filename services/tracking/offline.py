@@ -71,6 +71,7 @@ def iter_reports(
                         highlight=False,
                     )
 
+
 def track_file(
     site: Site,
     reports: Path,
