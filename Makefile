@@ -3,7 +3,7 @@ PYTHON ?= python3.11
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
-CORE   := shared services/tracking services/simulator services/sites
+CORE   := shared gateway services/tracking services/simulator services/sites
 
 .PHONY: setup lint test test-fast run bench clean
 

@@ -13,7 +13,15 @@ import math
 from typing import Annotated, Literal, TypeVar
 
 import orjson
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    Strict,
+    StrictBool,
+    ValidationError,
+    field_validator,
+)
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -35,8 +43,10 @@ M = TypeVar("M", bound=BaseModel)
 Identifier = Annotated[
     str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.:-]*$")
 ]
-EpochMs = Annotated[int, Field(ge=0, lt=2**53)]
-Seq = Annotated[int, Field(ge=0, lt=2**63)]
+# numbers and booleans are taken as sent, never coerced from strings ("7" is not a seq)
+EpochMs = Annotated[int, Strict(), Field(ge=0, lt=2**53)]
+Seq = Annotated[int, Strict(), Field(ge=0, lt=2**63)]
+Dbm = Annotated[float, Strict()]
 
 
 class ContractError(ValueError):
@@ -56,7 +66,7 @@ class RssiReading(_Contract):
     """The signal strength one base station received from one spot sensor."""
 
     sensor: Identifier
-    rssi_dbm: float = Field(description="Received signal strength, dBm")
+    rssi_dbm: Dbm = Field(description="Received signal strength, dBm")
 
 
 class RssiReport(_Contract):
@@ -92,8 +102,8 @@ class OccupancyReport(_Contract):
     sensor: Identifier
     seq: Seq
     ts_ms: EpochMs
-    occupied: bool
-    battery_v: float | None = Field(default=None, ge=0.0, le=10.0)
+    occupied: StrictBool
+    battery_v: Annotated[float, Strict()] | None = Field(default=None, ge=0.0, le=10.0)
 
     model_config = ConfigDict(
         json_schema_extra={

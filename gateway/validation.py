@@ -1,0 +1,244 @@
+"""Field-message validation: contracts, the site, limits, clocks and sequence numbers.
+
+Every message from a base station (RSSI report) or a spot sensor (occupancy report) is
+checked, in this order, and the first failure refuses it with a machine-readable reason:
+
+==================  ==========================================================
+reason              refused when
+==================  ==========================================================
+``oversized``       the payload is larger than ``max_payload_bytes``
+``malformed_json``  it is not JSON (NaN and Infinity are not JSON)
+``not_an_object``   it is JSON but not an object
+``schema``          it does not match its wire contract (types, names, version)
+``too_many_readings``  an RSSI report has more than ``max_readings`` readings
+``rssi_out_of_range``  a reading is not a finite value in ``[rssi_min, rssi_max]`` dBm
+``unknown_sensor``  it names a sensor the site does not have
+``clock_skew``      ``ts_ms`` is further than the allowed skew from gateway time
+``duplicate``       the same message (same source, seq and content) was seen before
+``replayed_seq``    the source already used this ``seq`` for another message, or the
+                    ``seq`` is too old to be checked (below the remembered window)
+==================  ==========================================================
+
+Sequence numbers are per source (station or sensor). Reordering is allowed: a ``seq``
+never seen before is accepted even if it is lower than the highest one, as long as it is
+within the last ``seq_window`` numbers of that source. Memory is bounded: ``seq_window``
+digests per source, and at most ``max_sources`` sources (the least recently heard are
+forgotten first).
+
+Pure: no I/O; the caller passes the gateway time ``now_ms``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections import Counter, OrderedDict
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import TypeVar
+
+import orjson
+
+from shared.contracts import ContractError, OccupancyReport, RssiReport, encode, validate
+from shared.site import Site
+
+__all__ = ["FieldValidator", "GatewayLimits", "Reason", "Refusal", "SeqGuard"]
+
+M = TypeVar("M", RssiReport, OccupancyReport)
+
+
+class Reason(StrEnum):
+    """Why a field message was refused."""
+
+    OVERSIZED = "oversized"
+    MALFORMED_JSON = "malformed_json"
+    NOT_AN_OBJECT = "not_an_object"
+    SCHEMA = "schema"
+    TOO_MANY_READINGS = "too_many_readings"
+    RSSI_OUT_OF_RANGE = "rssi_out_of_range"
+    UNKNOWN_SENSOR = "unknown_sensor"
+    CLOCK_SKEW = "clock_skew"
+    DUPLICATE = "duplicate"
+    REPLAYED_SEQ = "replayed_seq"
+
+
+@dataclass(frozen=True)
+class GatewayLimits:
+    """What the gateway accepts."""
+
+    max_payload_bytes: int = 16 * 1024
+    max_readings: int = 64
+    rssi_min_dbm: float = -130.0
+    rssi_max_dbm: float = 0.0
+    max_past_skew_ms: int = 60_000
+    max_future_skew_ms: int = 5_000
+    seq_window: int = 4096
+    max_sources: int = 200_000
+
+    def __post_init__(self) -> None:
+        if self.max_payload_bytes < 64 or self.max_readings < 1 or self.seq_window < 1:
+            raise ValueError("limits must be positive (payload >= 64 bytes)")
+        if self.rssi_min_dbm >= self.rssi_max_dbm:
+            raise ValueError("rssi_min_dbm must be below rssi_max_dbm")
+        if self.max_past_skew_ms < 0 or self.max_future_skew_ms < 0 or self.max_sources < 1:
+            raise ValueError("skews must be >= 0 and max_sources >= 1")
+
+
+@dataclass(frozen=True)
+class Refusal:
+    """A refused message: the reason, a human-readable detail, and its source if known."""
+
+    reason: Reason
+    detail: str
+    kind: str
+    source: str | None = None
+
+    def as_dict(self) -> dict[str, str | None]:
+        return {
+            "reason": str(self.reason),
+            "detail": self.detail,
+            "kind": self.kind,
+            "source": self.source,
+        }
+
+
+class _RefusedError(Exception):
+    def __init__(self, reason: Reason, detail: str, source: str | None = None) -> None:
+        super().__init__(detail)
+        self.reason = reason
+        self.detail = detail
+        self.source = source
+
+
+class SeqGuard:
+    """Per-source sequence numbers seen recently, with the digest of each message."""
+
+    def __init__(self, window: int, max_sources: int) -> None:
+        self.window = window
+        self.max_sources = max_sources
+        self._seen: OrderedDict[str, tuple[int, dict[int, bytes]]] = OrderedDict()
+
+    def check(self, source: str, seq: int, digest: bytes) -> Reason | None:
+        """``None`` and remember the message if it is new; else why it is refused."""
+        entry = self._seen.get(source)
+        if entry is None:
+            self._seen[source] = (seq, {seq: digest})
+            while len(self._seen) > self.max_sources:
+                self._seen.popitem(last=False)
+            return None
+        self._seen.move_to_end(source)
+        top, recent = entry
+        if seq in recent:
+            return Reason.DUPLICATE if recent[seq] == digest else Reason.REPLAYED_SEQ
+        if seq <= top - self.window:
+            return Reason.REPLAYED_SEQ
+        recent[seq] = digest
+        if seq > top:
+            top = seq
+            floor = top - self.window
+            if len(recent) > self.window:
+                for old in [s for s in recent if s <= floor]:
+                    del recent[old]
+        self._seen[source] = (top, recent)
+        return None
+
+
+class FieldValidator:
+    """Validates field messages against the contracts, a site and the limits."""
+
+    def __init__(self, site: Site, limits: GatewayLimits | None = None) -> None:
+        self.site = site
+        self.limits = limits or GatewayLimits()
+        self.sensors = frozenset(s.id for s in site.sensors)
+        self.counters: Counter[str] = Counter()
+        self._stations = SeqGuard(self.limits.seq_window, self.limits.max_sources)
+        self._sensors = SeqGuard(self.limits.seq_window, self.limits.max_sources)
+
+    def check_rssi(self, payload: bytes, now_ms: int) -> RssiReport | Refusal:
+        """An accepted RSSI report, or the refusal."""
+        try:
+            report = self._parse(payload, RssiReport)
+            lim = self.limits
+            if len(report.readings) > lim.max_readings:
+                raise _RefusedError(
+                    Reason.TOO_MANY_READINGS,
+                    f"{len(report.readings)} readings > {lim.max_readings}",
+                    report.station,
+                )
+            for r in report.readings:
+                if not (
+                    math.isfinite(r.rssi_dbm) and lim.rssi_min_dbm <= r.rssi_dbm <= lim.rssi_max_dbm
+                ):
+                    raise _RefusedError(
+                        Reason.RSSI_OUT_OF_RANGE,
+                        f"sensor {r.sensor}: {r.rssi_dbm} dBm",
+                        report.station,
+                    )
+                if r.sensor not in self.sensors:
+                    raise _RefusedError(
+                        Reason.UNKNOWN_SENSOR, f"sensor {r.sensor!r}", report.station
+                    )
+            self._check_clock(report.ts_ms, now_ms, report.station)
+            self._check_seq(self._stations, report.station, report.seq, report)
+        except _RefusedError as exc:
+            return self._refuse("rssi", exc)
+        self.counters["accepted_rssi"] += 1
+        return report
+
+    def check_occupancy(self, payload: bytes, now_ms: int) -> OccupancyReport | Refusal:
+        """An accepted occupancy report, or the refusal."""
+        try:
+            report = self._parse(payload, OccupancyReport)
+            if report.sensor not in self.sensors:
+                raise _RefusedError(
+                    Reason.UNKNOWN_SENSOR, f"sensor {report.sensor!r}", report.sensor
+                )
+            self._check_clock(report.ts_ms, now_ms, report.sensor)
+            self._check_seq(self._sensors, report.sensor, report.seq, report)
+        except _RefusedError as exc:
+            return self._refuse("occupancy", exc)
+        self.counters["accepted_occupancy"] += 1
+        return report
+
+    # -- steps -----------------------------------------------------------------------------
+
+    def _parse(self, payload: bytes, kind: type[M]) -> M:
+        if len(payload) > self.limits.max_payload_bytes:
+            raise _RefusedError(
+                Reason.OVERSIZED, f"{len(payload)} bytes > {self.limits.max_payload_bytes}"
+            )
+        try:
+            raw = orjson.loads(payload)
+        except orjson.JSONDecodeError as exc:
+            raise _RefusedError(Reason.MALFORMED_JSON, str(exc)) from exc
+        try:
+            return validate(kind, raw)
+        except ContractError as exc:
+            source = None
+            if isinstance(raw, dict):
+                s = raw.get("station", raw.get("sensor"))
+                source = s if isinstance(s, str) and len(s) <= 64 else None
+            raise _RefusedError(Reason(exc.reason), exc.detail, source) from exc
+
+    def _check_clock(self, ts_ms: int, now_ms: int, source: str) -> None:
+        lim = self.limits
+        if ts_ms < now_ms - lim.max_past_skew_ms or ts_ms > now_ms + lim.max_future_skew_ms:
+            raise _RefusedError(
+                Reason.CLOCK_SKEW,
+                f"ts_ms {ts_ms} is {ts_ms - now_ms:+d} ms from gateway time",
+                source,
+            )
+
+    def _check_seq(
+        self, guard: SeqGuard, source: str, seq: int, report: RssiReport | OccupancyReport
+    ) -> None:
+        # the digest of the canonical encoding: the same message re-sent is a duplicate
+        # whatever its JSON spacing
+        digest = hashlib.blake2b(encode(report), digest_size=8).digest()
+        reason = guard.check(source, seq, digest)
+        if reason is not None:
+            raise _RefusedError(reason, f"seq {seq} of {source}", source)
+
+    def _refuse(self, kind: str, exc: _RefusedError) -> Refusal:
+        self.counters[f"refused_{exc.reason}"] += 1
+        return Refusal(exc.reason, exc.detail, kind, exc.source)
