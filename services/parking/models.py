@@ -1,0 +1,137 @@
+"""The parking service's tables (SQLAlchemy 2, typed): the one place they are defined.
+
+site -< zone -< spot -- sensor; site -< panel; spot -< occupancy_event (history); spot -- hold.
+Times are UTC epoch milliseconds (``*_ms``), as on the wire. The schema is created by the
+Alembic migrations in ``services/parking/migrations``, never by ``create_all`` in production.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    BigInteger,
+    Boolean,
+    Float,
+    ForeignKey,
+    ForeignKeyConstraint,
+    Index,
+    Integer,
+    String,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+
+__all__ = [
+    "Base",
+    "HoldRow",
+    "OccupancyEventRow",
+    "PanelRow",
+    "SensorRow",
+    "SiteRow",
+    "SpotRow",
+    "ZoneRow",
+]
+
+ID = String(64)
+
+
+class Base(DeclarativeBase):
+    """Declarative base of the parking tables."""
+
+
+class SiteRow(Base):
+    __tablename__ = "site"
+    id: Mapped[str] = mapped_column(ID, primary_key=True)
+    name: Mapped[str] = mapped_column(String(200))
+    origin_lat: Mapped[float] = mapped_column(Float)
+    origin_lon: Mapped[float] = mapped_column(Float)
+    channel: Mapped[dict[str, Any]] = mapped_column(JSON)
+    loaded_ms: Mapped[int] = mapped_column(BigInteger)
+
+
+class ZoneRow(Base):
+    __tablename__ = "zone"
+    site_id: Mapped[str] = mapped_column(
+        ID, ForeignKey("site.id", ondelete="CASCADE"), primary_key=True
+    )
+    id: Mapped[str] = mapped_column(ID, primary_key=True)
+    name: Mapped[str] = mapped_column(String(200))
+    polygon: Mapped[list[list[float]]] = mapped_column(JSON)
+
+
+class SpotRow(Base):
+    __tablename__ = "spot"
+    __table_args__ = (
+        ForeignKeyConstraint(["site_id", "zone_id"], ["zone.site_id", "zone.id"]),
+        Index("ix_spot_zone", "site_id", "zone_id"),
+    )
+    site_id: Mapped[str] = mapped_column(
+        ID, ForeignKey("site.id", ondelete="CASCADE"), primary_key=True
+    )
+    id: Mapped[str] = mapped_column(ID, primary_key=True)
+    zone_id: Mapped[str] = mapped_column(ID)
+    lat: Mapped[float] = mapped_column(Float)
+    lon: Mapped[float] = mapped_column(Float)
+    status: Mapped[str] = mapped_column(String(16), default="unknown")
+    status_ms: Mapped[int] = mapped_column(BigInteger, default=0)
+    closed: Mapped[bool] = mapped_column(Boolean, default=False)
+
+
+class SensorRow(Base):
+    __tablename__ = "sensor"
+    __table_args__ = (
+        ForeignKeyConstraint(["site_id", "spot_id"], ["spot.site_id", "spot.id"]),
+        UniqueConstraint("site_id", "spot_id", name="uq_sensor_spot"),
+    )
+    site_id: Mapped[str] = mapped_column(
+        ID, ForeignKey("site.id", ondelete="CASCADE"), primary_key=True
+    )
+    id: Mapped[str] = mapped_column(ID, primary_key=True)
+    spot_id: Mapped[str] = mapped_column(ID)
+    p0_dbm: Mapped[float | None] = mapped_column(Float, nullable=True)
+    last_seen_ms: Mapped[int | None] = mapped_column(BigInteger, nullable=True)
+    last_seq: Mapped[int | None] = mapped_column(BigInteger, nullable=True)
+    battery_v: Mapped[float | None] = mapped_column(Float, nullable=True)
+
+
+class OccupancyEventRow(Base):
+    """One change of a spot's status; (site, spot, ts_ms, status) makes re-applying a no-op."""
+
+    __tablename__ = "occupancy_event"
+    __table_args__ = (
+        ForeignKeyConstraint(["site_id", "spot_id"], ["spot.site_id", "spot.id"]),
+        UniqueConstraint("site_id", "spot_id", "ts_ms", "status", name="uq_event"),
+        Index("ix_event_spot_time", "site_id", "spot_id", "ts_ms"),
+    )
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    site_id: Mapped[str] = mapped_column(ID)
+    spot_id: Mapped[str] = mapped_column(ID)
+    ts_ms: Mapped[int] = mapped_column(BigInteger)
+    status: Mapped[str] = mapped_column(String(16))
+    cause: Mapped[str] = mapped_column(String(32))
+    seq: Mapped[int | None] = mapped_column(BigInteger, nullable=True)
+
+
+class PanelRow(Base):
+    __tablename__ = "panel"
+    site_id: Mapped[str] = mapped_column(
+        ID, ForeignKey("site.id", ondelete="CASCADE"), primary_key=True
+    )
+    id: Mapped[str] = mapped_column(ID, primary_key=True)
+    name: Mapped[str] = mapped_column(String(200))
+    lat: Mapped[float] = mapped_column(Float)
+    lon: Mapped[float] = mapped_column(Float)
+    zones: Mapped[list[dict[str, str]]] = mapped_column(JSON)
+
+
+class HoldRow(Base):
+    """A spot held for a guided vehicle until ``expires_ms``."""
+
+    __tablename__ = "hold"
+    __table_args__ = (ForeignKeyConstraint(["site_id", "spot_id"], ["spot.site_id", "spot.id"]),)
+    site_id: Mapped[str] = mapped_column(ID, primary_key=True)
+    spot_id: Mapped[str] = mapped_column(ID, primary_key=True)
+    vehicle: Mapped[str] = mapped_column(ID, index=True)
+    expires_ms: Mapped[int] = mapped_column(BigInteger)

@@ -1,0 +1,233 @@
+"""The parking service's database: engine, migrations, the site loader and occupancy writes.
+
+SQLite file by default, PostgreSQL by URL (``postgresql+psycopg://...``). Connections are
+pre-pinged so that a restarted database is reconnected transparently. Every write is
+idempotent: loading the same site again changes nothing but names and geometry; applying
+the same occupancy event twice inserts one history row.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from alembic import command
+from alembic.config import Config
+from sqlalchemy import Engine, create_engine, event, select
+from sqlalchemy.dialects.postgresql import insert as pg_insert
+from sqlalchemy.dialects.sqlite import insert as sqlite_insert
+from sqlalchemy.orm import Session
+
+from services.parking.models import (
+    OccupancyEventRow,
+    PanelRow,
+    SensorRow,
+    SiteRow,
+    SpotRow,
+    ZoneRow,
+)
+from shared.site import Site
+
+__all__ = ["SpotEvent", "apply_events", "load_site", "make_engine", "migrate", "spot_states"]
+
+MIGRATIONS = Path(__file__).parent / "migrations"
+
+
+def make_engine(url: str, **kwargs: Any) -> Engine:
+    """An engine with pre-ping; SQLite gets foreign keys on and a busy timeout."""
+    if url.startswith("sqlite"):
+        engine = create_engine(url, pool_pre_ping=True, connect_args={"timeout": 30}, **kwargs)
+
+        @event.listens_for(engine, "connect")
+        def _sqlite_pragmas(dbapi_conn: Any, _record: Any) -> None:
+            cur = dbapi_conn.cursor()
+            cur.execute("PRAGMA foreign_keys=ON")
+            cur.execute("PRAGMA journal_mode=WAL")
+            cur.close()
+
+        return engine
+    return create_engine(url, pool_pre_ping=True, **kwargs)
+
+
+def migrate(engine: Engine, revision: str = "head") -> None:
+    """Bring the schema to ``revision`` with the Alembic migrations."""
+    cfg = Config()
+    cfg.set_main_option("script_location", str(MIGRATIONS))
+    with engine.begin() as conn:
+        cfg.attributes["connection"] = conn
+        command.upgrade(cfg, revision)
+
+
+def _upsert(
+    session: Session,
+    row_type: type[Any],
+    rows: list[dict[str, Any]],
+    keys: Sequence[str],
+    update: Sequence[str],
+) -> int:
+    """Insert rows, updating ``update`` columns (or ignoring) on a key conflict; rows written."""
+    if not rows:
+        return 0
+    written = 0
+    dialect = session.get_bind().dialect.name
+    insert = pg_insert if dialect == "postgresql" else sqlite_insert
+    for chunk in range(0, len(rows), 2000):
+        stmt = insert(row_type).values(rows[chunk : chunk + 2000])
+        if update:
+            stmt = stmt.on_conflict_do_update(
+                index_elements=list(keys), set_={c: stmt.excluded[c] for c in update}
+            )
+        else:
+            stmt = stmt.on_conflict_do_nothing(index_elements=list(keys))
+        # rows that RETURNING reports: a row skipped on conflict returns nothing (rowcount is
+        # not reliable for multi-row statements across drivers)
+        key_col = getattr(row_type, keys[0])
+        written += len(session.execute(stmt.returning(key_col)).all())
+    return written
+
+
+def load_site(session: Session, site: Site, now_ms: int | None = None) -> None:
+    """Load or refresh a site; existing spots keep their status and history."""
+    now_ms = int(time.time() * 1000) if now_ms is None else now_ms
+    header = site.raw.get("site", {})
+    _upsert(
+        session,
+        SiteRow,
+        [
+            {
+                "id": site.id,
+                "name": site.name,
+                "origin_lat": site.frame.lat,
+                "origin_lon": site.frame.lon,
+                "channel": header.get("channel", {}),
+                "loaded_ms": now_ms,
+            }
+        ],
+        ["id"],
+        ["name", "origin_lat", "origin_lon", "channel", "loaded_ms"],
+    )
+    lat_lon = {z.id: z for z in site.zones}
+    _upsert(
+        session,
+        ZoneRow,
+        [
+            {
+                "site_id": site.id,
+                "id": z.id,
+                "name": z.name,
+                "polygon": [[float(x), float(y)] for x, y in z.xy],
+            }
+            for z in lat_lon.values()
+        ],
+        ["site_id", "id"],
+        ["name", "polygon"],
+    )
+    _upsert(
+        session,
+        SpotRow,
+        [
+            {
+                "site_id": site.id,
+                "id": s.spot,
+                "zone_id": s.zone,
+                "lat": s.lat,
+                "lon": s.lon,
+                "status": "unknown",
+                "status_ms": 0,
+                "closed": False,
+            }
+            for s in site.sensors
+        ],
+        ["site_id", "id"],
+        ["zone_id", "lat", "lon"],
+    )
+    _upsert(
+        session,
+        SensorRow,
+        [
+            {"site_id": site.id, "id": s.id, "spot_id": s.spot, "p0_dbm": s.p0_dbm}
+            for s in site.sensors
+        ],
+        ["site_id", "id"],
+        ["spot_id", "p0_dbm"],
+    )
+    _upsert(
+        session,
+        PanelRow,
+        [
+            {
+                "site_id": site.id,
+                "id": p.id,
+                "name": p.name,
+                "lat": float(site.frame.to_wgs84(p.x_m, p.y_m)[0]),
+                "lon": float(site.frame.to_wgs84(p.x_m, p.y_m)[1]),
+                "zones": [{"zone": z.zone, "arrow": z.arrow} for z in p.zones],
+            }
+            for p in site.panels
+        ],
+        ["site_id", "id"],
+        ["name", "lat", "lon", "zones"],
+    )
+
+
+@dataclass(frozen=True)
+class SpotEvent:
+    """A change of a spot's status, as the occupancy core decides it."""
+
+    spot: str
+    status: str  # free | occupied | unknown | closed
+    ts_ms: int
+    cause: str
+    seq: int | None = None
+
+
+def apply_events(session: Session, site_id: str, events: Iterable[SpotEvent]) -> int:
+    """Record events in the history and move each spot to its newest status; idempotent.
+
+    Returns the number of history rows inserted (0 when every event was already there).
+    """
+    evs = list(events)
+    if not evs:
+        return 0
+    inserted = _upsert(
+        session,
+        OccupancyEventRow,
+        [
+            {
+                "site_id": site_id,
+                "spot_id": e.spot,
+                "ts_ms": e.ts_ms,
+                "status": e.status,
+                "cause": e.cause,
+                "seq": e.seq,
+            }
+            for e in evs
+        ],
+        ["site_id", "spot_id", "ts_ms", "status"],
+        [],
+    )
+    newest: dict[str, SpotEvent] = {}
+    for e in evs:
+        if e.spot not in newest or e.ts_ms >= newest[e.spot].ts_ms:
+            newest[e.spot] = e
+    rows = session.scalars(
+        select(SpotRow).where(SpotRow.site_id == site_id, SpotRow.id.in_(list(newest)))
+    ).all()
+    for row in rows:
+        e = newest[row.id]
+        if e.ts_ms >= row.status_ms:
+            row.status = e.status
+            row.status_ms = e.ts_ms
+            row.closed = e.status == "closed"
+    return inserted
+
+
+def spot_states(session: Session, site_id: str) -> dict[str, tuple[str, int]]:
+    """Every spot's ``(status, status_ms)``."""
+    return {
+        r.id: (r.status, r.status_ms)
+        for r in session.scalars(select(SpotRow).where(SpotRow.site_id == site_id))
+    }
