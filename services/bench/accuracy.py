@@ -427,7 +427,7 @@ PIPELINES: list[tuple[str, dict[str, Any]]] = [
     ("ML + projection + 1-D KF", {"positioning": "ml", "road": "project", "motion": "kf1d"}),
     ("road-constrained ML", {"positioning": "ml", "road": "road-ml", "motion": "raw"}),
     (
-        "road-constrained ML + 1-D KF (default)",
+        "road-constrained ML + 1-D KF",
         {"positioning": "ml", "road": "road-ml", "motion": "kf1d"},
     ),
     ("2-D IMM on ML fixes", {"positioning": "ml", "road": "none", "motion": "imm"}),
@@ -436,8 +436,8 @@ PIPELINES: list[tuple[str, dict[str, Any]]] = [
         {"positioning": "ml", "road": "road-ml", "motion": "imm"},
     ),
 ]
-DEFAULT_PIPELINE = "road-constrained ML + 1-D KF (default)"
-BEST_PIPELINE = "default + online self-calibration (per-sensor P0)"
+ROAD_KF_PIPELINE = "road-constrained ML + 1-D KF"
+BEST_PIPELINE = "road-ML + 1-D KF + online self-calibration (the default)"
 
 
 def _tune_field(site: Site, base: TrackerConfig, tuning: Sequence[FieldData]) -> TrackerConfig:
@@ -538,18 +538,18 @@ def section_bc(site: Site, runs: int, seed: int, out: Path, console: Console) ->
             xy = track_field(site, cfg, d)
             results[name][d.speed_kmh] = _errors(xy, d.truth)
             errs_for_plot[name][d.speed_kmh] = np.hypot(*(xy - d.truth).reshape(-1, 2).T)
-    default_cfg = chosen[DEFAULT_PIPELINE]
+    road_kf_cfg = chosen[ROAD_KF_PIPELINE]
     # survey calibration of per-sensor P0 on the true channel (no mismatch)
-    name = "default + per-sensor P0 from the sensor survey"
+    name = "road-ML + 1-D KF + sensor-survey calibration"
     results[name] = {}
     for d in scored:
         chans = _survey_channels(site, d, true_ch)
-        results[name][d.speed_kmh] = _errors(track_field(site, default_cfg, d, chans), d.truth)
-    name = "default + online self-calibration (per-sensor P0)"
+        results[name][d.speed_kmh] = _errors(track_field(site, road_kf_cfg, d, chans), d.truth)
+    name = "road-ML + 1-D KF + online self-calibration (the default)"
     results[name] = {}
     for d in scored:
         chans, _ = _online_channels(site, d, true_ch)
-        results[name][d.speed_kmh] = _errors(track_field(site, default_cfg, d, chans), d.truth)
+        results[name][d.speed_kmh] = _errors(track_field(site, road_kf_cfg, d, chans), d.truth)
     table = Table(
         title=f"(b) field experiment, uab-campus R1: {runs} scored drives per speed, "
         f"{tune_n} tuning drives"
@@ -576,25 +576,25 @@ def section_bc(site: Site, runs: int, seed: int, out: Path, console: Console) ->
     )
     wrong_site = site.with_channel(wrong)
     mismatch: dict[str, dict[float, tuple[float, float, float]]] = {
-        "default, channel off (no calibration)": {},
-        "default + online self-calibration": {},
-        "default + survey self-calibration": {},
+        "road-ML + 1-D KF, no calibration": {},
+        "road-ML + 1-D KF + online self-calibration (the default)": {},
+        "road-ML + 1-D KF + sensor-survey calibration": {},
         "WAPM (linear) + projection + 1-D KF": {},
     }
     cal_stats: dict[float, dict[str, float]] = {}
     for d in scored:
         m = mismatch
-        m["default, channel off (no calibration)"][d.speed_kmh] = _errors(
-            track_field(wrong_site, default_cfg, d), d.truth
+        m["road-ML + 1-D KF, no calibration"][d.speed_kmh] = _errors(
+            track_field(wrong_site, road_kf_cfg, d), d.truth
         )
         chans, stats = _online_channels(wrong_site, d, true_ch)
         cal_stats[d.speed_kmh] = stats
-        m["default + online self-calibration"][d.speed_kmh] = _errors(
-            track_field(wrong_site, default_cfg, d, chans), d.truth
+        m["road-ML + 1-D KF + online self-calibration (the default)"][d.speed_kmh] = _errors(
+            track_field(wrong_site, road_kf_cfg, d, chans), d.truth
         )
         chans = _survey_channels(wrong_site, d, true_ch)
-        m["default + survey self-calibration"][d.speed_kmh] = _errors(
-            track_field(wrong_site, default_cfg, d, chans), d.truth
+        m["road-ML + 1-D KF + sensor-survey calibration"][d.speed_kmh] = _errors(
+            track_field(wrong_site, road_kf_cfg, d, chans), d.truth
         )
         m["WAPM (linear) + projection + 1-D KF"][d.speed_kmh] = _errors(
             track_field(wrong_site, chosen["WAPM (linear) + projection + 1-D KF"], d), d.truth
@@ -832,7 +832,7 @@ def _markdown(
         lines.append(
             f"| {name} | "
             + " | ".join(f"{by[v][i]:.2f}" for v in bc["speeds"] for i in (0, 1))
-            + f" | {bc['chosen'].get(name, 'as default')} |"
+            + f" | {bc['chosen'].get(name, 'as road-ML + 1-D KF')} |"
         )
     lines += [
         "",
@@ -889,7 +889,7 @@ def run(
     bc = section_bc(site, runs, seed, out, console)
     d = section_d(site, a, seed, out, console)
     f = bc["field"][BEST_PIPELINE]
-    m = bc["mismatch"]["default + online self-calibration"]
+    m = bc["mismatch"]["road-ML + 1-D KF + online self-calibration (the default)"]
     summary = {
         "bench": "accuracy",
         "field_10kmh_mean_m": round(f[10.0][0], 3),
