@@ -17,6 +17,8 @@ reason              refused when
 ``duplicate``       the same message (same source, seq and content) was seen before
 ``replayed_seq``    the source already used this ``seq`` for another message, or the
                     ``seq`` is too old to be checked (below the remembered window)
+``source_mismatch``  the station or sensor in the payload is not the one of the key it
+                    was published on
 ==================  ==========================================================
 
 Sequence numbers are per source (station or sensor). Reordering is allowed: a ``seq``
@@ -60,6 +62,7 @@ class Reason(StrEnum):
     CLOCK_SKEW = "clock_skew"
     DUPLICATE = "duplicate"
     REPLAYED_SEQ = "replayed_seq"
+    SOURCE_MISMATCH = "source_mismatch"
 
 
 @dataclass(frozen=True)
@@ -154,10 +157,18 @@ class FieldValidator:
         self._stations = SeqGuard(self.limits.seq_window, self.limits.max_sources)
         self._sensors = SeqGuard(self.limits.seq_window, self.limits.max_sources)
 
-    def check_rssi(self, payload: bytes, now_ms: int) -> RssiReport | Refusal:
-        """An accepted RSSI report, or the refusal."""
+    def check_rssi(
+        self, payload: bytes, now_ms: int, station: str | None = None
+    ) -> RssiReport | Refusal:
+        """An accepted RSSI report, or the refusal; ``station`` is the one its key names."""
         try:
             report = self._parse(payload, RssiReport)
+            if station is not None and report.station != station:
+                raise _RefusedError(
+                    Reason.SOURCE_MISMATCH,
+                    f"station {report.station!r} on the key of {station!r}",
+                    station,
+                )
             lim = self.limits
             if len(report.readings) > lim.max_readings:
                 raise _RefusedError(
@@ -185,10 +196,18 @@ class FieldValidator:
         self.counters["accepted_rssi"] += 1
         return report
 
-    def check_occupancy(self, payload: bytes, now_ms: int) -> OccupancyReport | Refusal:
-        """An accepted occupancy report, or the refusal."""
+    def check_occupancy(
+        self, payload: bytes, now_ms: int, sensor: str | None = None
+    ) -> OccupancyReport | Refusal:
+        """An accepted occupancy report, or the refusal; ``sensor`` is the one its key names."""
         try:
             report = self._parse(payload, OccupancyReport)
+            if sensor is not None and report.sensor != sensor:
+                raise _RefusedError(
+                    Reason.SOURCE_MISMATCH,
+                    f"sensor {report.sensor!r} on the key of {sensor!r}",
+                    sensor,
+                )
             if report.sensor not in self.sensors:
                 raise _RefusedError(
                     Reason.UNKNOWN_SENSOR, f"sensor {report.sensor!r}", report.sensor

@@ -28,6 +28,7 @@ __all__ = [
     "ContractError",
     "GroundTruth",
     "OccupancyReport",
+    "Reject",
     "RssiReading",
     "RssiReport",
     "TrackEstimate",
@@ -198,6 +199,36 @@ class GroundTruth(_Contract):
     omega_radps: float = 0.0
     road: Identifier | None = None
     along_m: float | None = None
+
+
+class Reject(_Contract):
+    """A field message the gateway refused, and why (published on the reject key)."""
+
+    v: Literal[1] = 1
+    kind: Literal["rssi", "occupancy"]
+    reason: str = Field(min_length=1, max_length=32, pattern=r"^[a-z_]+$")
+    detail: str = Field(max_length=500)
+    source: Identifier | None = None
+    key: str = Field(max_length=500)
+    size_bytes: int = Field(ge=0)
+    gateway_ms: EpochMs
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "v": 1,
+                    "kind": "rssi",
+                    "reason": "unknown_sensor",
+                    "detail": "sensor 'S99'",
+                    "source": "obu-17",
+                    "key": "parkwise/uab-campus/field/rssi/obu-17",
+                    "size_bytes": 118,
+                    "gateway_ms": 1765533600200,
+                }
+            ]
+        }
+    )
 
 
 def encode(message: BaseModel) -> bytes:

@@ -15,6 +15,7 @@ from shared.contracts import (
     ContractError,
     GroundTruth,
     OccupancyReport,
+    Reject,
     RssiReport,
     TrackEstimate,
     decode,
@@ -22,7 +23,7 @@ from shared.contracts import (
 )
 
 SNAPSHOTS = Path(__file__).parent / "schemas"
-CONTRACTS = [RssiReport, OccupancyReport, TrackEstimate, GroundTruth]
+CONTRACTS = [RssiReport, OccupancyReport, TrackEstimate, GroundTruth, Reject]
 
 FIRMWARE_RSSI = (
     b'{"v": 1, "station": "obu-17", "vehicle": "car-17", "seq": 42, "ts_ms": 1765533600123,'

@@ -1,0 +1,121 @@
+"""The gateway service: field reports in from the bus, accepted ones out, refusals published.
+
+For every message under ``parkwise/<site>/field/**``:
+
+- an accepted RSSI report is published, unchanged, on the measurement key of its vehicle's
+  tracking shard (``shard_of(vehicle, shards)``);
+- an accepted occupancy report is published on the occupancy-change key of its sensor;
+- a refused message is published as a ``Reject`` on ``.../reject/<kind>/<reason>`` and
+  counted by reason. Nothing a field device sends can stop the loop: every message is
+  handled on its own and an unexpected error is logged, counted and survived.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter
+from collections.abc import AsyncIterator, Awaitable, Callable
+from typing import Any, Protocol
+
+from gateway.validation import FieldValidator, GatewayLimits, Refusal
+from shared.contracts import Reject, encode
+from shared.keys import KeySpaceError, SiteKeys, parse_occupancy_report, parse_rssi_report
+from shared.site import Site
+
+__all__ = ["GatewayService"]
+
+log = logging.getLogger("parkwise.gateway")
+
+
+class _Sample(Protocol):
+    key: str
+    payload: bytes
+
+
+class _Bus(Protocol):
+    def publish(self, key: str, payload: bytes) -> Awaitable[None]: ...
+
+    def subscribe(self, key_expr: str) -> Any: ...
+
+
+def _wall_ms() -> int:
+    return time.time_ns() // 1_000_000
+
+
+class GatewayService:
+    """Validates field reports of one site and routes them on."""
+
+    def __init__(
+        self,
+        site: Site,
+        bus: _Bus,
+        *,
+        shards: int = 1,
+        limits: GatewayLimits | None = None,
+        clock_ms: Callable[[], int] = _wall_ms,
+    ) -> None:
+        if shards < 1:
+            raise ValueError("shards must be >= 1")
+        self.site = site
+        self.bus = bus
+        self.keys = SiteKeys(site.id)
+        self.shards = shards
+        self.validator = FieldValidator(site, limits)
+        self.clock_ms = clock_ms
+        self.counters: Counter[str] = self.validator.counters
+
+    async def handle(self, key: str, payload: bytes) -> bool:
+        """Handle one field message; whether it was accepted."""
+        now = self.clock_ms()
+        try:
+            if "/field/rssi/" in key:
+                station = parse_rssi_report(key).station
+                out_r = self.validator.check_rssi(payload, now, station)
+                if isinstance(out_r, Refusal):
+                    await self._reject(out_r, key, payload, station, now)
+                    return False
+                await self.bus.publish(self.keys.measurement(out_r.vehicle, self.shards), payload)
+                return True
+            if "/field/occupancy/" in key:
+                sensor = parse_occupancy_report(key).sensor
+                out_o = self.validator.check_occupancy(payload, now, sensor)
+                if isinstance(out_o, Refusal):
+                    await self._reject(out_o, key, payload, sensor, now)
+                    return False
+                await self.bus.publish(self.keys.occupancy_change(out_o.sensor), payload)
+                return True
+            self.counters["ignored_keys"] += 1
+            return False
+        except KeySpaceError as exc:
+            self.counters["bad_keys"] += 1
+            log.warning(
+                "field message on a key outside the key space",
+                extra={"key": key, "error": str(exc)},
+            )
+            return False
+
+    async def _reject(
+        self, refusal: Refusal, key: str, payload: bytes, key_source: str, now: int
+    ) -> None:
+        reject = Reject(
+            kind="rssi" if refusal.kind == "rssi" else "occupancy",
+            reason=str(refusal.reason),
+            detail=refusal.detail[:500],
+            source=refusal.source or key_source,
+            key=key[:500],
+            size_bytes=len(payload),
+            gateway_ms=now,
+        )
+        await self.bus.publish(self.keys.reject(reject.kind, reject.reason), encode(reject))
+
+    async def run(self) -> None:
+        """Consume the site's field reports until the subscription ends."""
+        subscription = self.bus.subscribe(self.keys.field_reports())
+        samples: AsyncIterator[_Sample] = aiter(subscription)
+        async for sample in samples:
+            try:
+                await self.handle(sample.key, bytes(sample.payload))
+            except Exception:  # a bug must not stop the door for field data
+                self.counters["internal_errors"] += 1
+                log.exception("gateway failed on a message", extra={"key": sample.key})
