@@ -15,10 +15,10 @@ from __future__ import annotations
 import logging
 import time
 from collections import Counter
-from collections.abc import AsyncIterator, Awaitable, Callable
-from typing import Any, Protocol
+from collections.abc import Callable
 
 from gateway.validation import FieldValidator, GatewayLimits, Refusal
+from services.bus import Bus
 from shared.contracts import Reject, encode
 from shared.keys import KeySpaceError, SiteKeys, parse_occupancy_report, parse_rssi_report
 from shared.site import Site
@@ -26,17 +26,6 @@ from shared.site import Site
 __all__ = ["GatewayService"]
 
 log = logging.getLogger("parkwise.gateway")
-
-
-class _Sample(Protocol):
-    key: str
-    payload: bytes
-
-
-class _Bus(Protocol):
-    def publish(self, key: str, payload: bytes) -> Awaitable[None]: ...
-
-    def subscribe(self, key_expr: str) -> Any: ...
 
 
 def _wall_ms() -> int:
@@ -49,7 +38,7 @@ class GatewayService:
     def __init__(
         self,
         site: Site,
-        bus: _Bus,
+        bus: Bus,
         *,
         shards: int = 1,
         limits: GatewayLimits | None = None,
@@ -111,11 +100,10 @@ class GatewayService:
 
     async def run(self) -> None:
         """Consume the site's field reports until the subscription ends."""
-        subscription = self.bus.subscribe(self.keys.field_reports())
-        samples: AsyncIterator[_Sample] = aiter(subscription)
-        async for sample in samples:
-            try:
-                await self.handle(sample.key, bytes(sample.payload))
-            except Exception:  # a bug must not stop the door for field data
-                self.counters["internal_errors"] += 1
-                log.exception("gateway failed on a message", extra={"key": sample.key})
+        with self.bus.subscribe(self.keys.field_reports(), local=False) as samples:
+            async for sample in samples:
+                try:
+                    await self.handle(sample.key, bytes(sample.payload))
+                except Exception:  # a bug must not stop the door for field data
+                    self.counters["internal_errors"] += 1
+                    log.exception("gateway failed on a message", extra={"key": sample.key})
