@@ -1,0 +1,69 @@
+"""The tracking service on the in-memory bus: batches in, one estimate per update out."""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.bench.accuracy import field_data
+from services.bus import MemoryBus, MemoryNetwork
+from services.tracking.service import TrackingService
+from services.tracking.tracker import TrackerConfig
+from shared.contracts import TrackEstimate, decode, encode
+from shared.keys import SiteKeys, shard_of
+from shared.site import Site, load_site
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def site() -> Site:
+    return load_site(ROOT / "deploy" / "sites" / "uab-campus.geojson")
+
+
+def test_tracks_its_shard_only_and_publishes_estimates(site: Site) -> None:
+    drives = field_data(site, 10.0, range(40, 46))
+
+    async def scenario() -> None:
+        net = MemoryNetwork()
+        feeder, svc_bus, watcher = MemoryBus(net), MemoryBus(net), MemoryBus(net)
+        keys = SiteKeys(site.id)
+        svc = TrackingService(
+            site,
+            svc_bus,
+            shards=[1],
+            n_shards=2,
+            config=TrackerConfig(self_calibrate=False),
+            tick_ms=20,
+        )
+        tracks = watcher.subscribe(keys.tracks())
+        alive = watcher.watch_liveliness(keys.alive_watch("tracking"))
+        task = asyncio.create_task(svc.run())
+        event = await asyncio.wait_for(alive.recv(), 2)
+        assert event.alive and event.key.endswith("shard-1")
+        steps = drives.reports(site, prefix="v")
+        mine = {f"v-{r}" for r in range(6) if shard_of(f"v-{r}", 2) == 1}
+        assert 0 < len(mine) < 6
+        sent = 0
+        for step in steps[:15]:
+            for rep in step:
+                await feeder.publish(keys.measurement(rep.vehicle, 2), encode(rep))
+                sent += rep.vehicle in mine
+            await asyncio.sleep(0.03)
+        got = [
+            decode(TrackEstimate, (await asyncio.wait_for(tracks.recv(), 2)).payload)
+            for _ in range(sent)
+        ]
+        task.cancel()
+        assert {e.vehicle for e in got} == mine
+        last = {e.vehicle: e for e in got}
+        for v, e in last.items():
+            r = int(v.split("-")[1])
+            k = int(np.flatnonzero(drives.t_ms + 1_765_533_600_000 == e.ts_ms)[0])
+            assert np.hypot(e.x_m - drives.truth[r, k, 0], e.y_m - drives.truth[r, k, 1]) < 6.0
+        assert svc.counters["estimates"] == sent
+
+    asyncio.run(scenario())
