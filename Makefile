@@ -3,7 +3,7 @@ PYTHON ?= python3.11
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
-CORE   := shared gateway services/tracking services/simulator services/sites
+CORE   := shared gateway services/bus services/parking services/tracking services/simulator services/sites services/runtime.py
 
 .PHONY: setup lint test test-fast run bench clean
 

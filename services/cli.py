@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import orjson
 import typer
@@ -154,6 +154,19 @@ def bench_accuracy(
     emit_json_line(result)
 
 
+@bench_app.command("guidance")
+def bench_guidance(
+    spots: Annotated[int, typer.Option(min=100)] = 50_000,
+    queries: Annotated[int, typer.Option(min=100)] = 20_000,
+    seed: Annotated[int, typer.Option()] = 2026,
+) -> None:
+    """Guidance query latency on a generated city."""
+    from services.bench import guidance
+
+    result = guidance.run(spots=spots, queries=queries, seed=seed, console=Console())
+    emit_json_line(result)
+
+
 @site_app.command("grid")
 def site_grid(
     spots: Annotated[int, typer.Option(min=10, help="Target number of spots")],
@@ -197,6 +210,107 @@ def demo(
     simulate("uab-campus", out=trace, vehicles=vehicles, duration=duration, seed=1)
     track("uab-campus", trace, out=tracks)
     Console().print(score_tracks(trace, tracks))
+
+
+# -- services -------------------------------------------------------------------------------
+
+ConnectOpt = Annotated[
+    list[str] | None,
+    typer.Option("--connect", help="Zenoh endpoint(s) to connect to (else PARKWISE_BUS_CONNECT)"),
+]
+
+
+def _bus_settings(connect: list[str] | None) -> Any:
+    from services.bus import BusSettings
+
+    return BusSettings(connect=connect) if connect else BusSettings()
+
+
+@app.command()
+def router(
+    listen: Annotated[
+        list[str] | None, typer.Option("--listen", help="Endpoint(s) to listen on")
+    ] = None,
+) -> None:
+    """A Zenoh router for the services on this machine (a Python session in router mode)."""
+    from services.bus.router import main as router_main
+
+    args: list[str] = []
+    for endpoint in listen or ["tcp/127.0.0.1:7447"]:
+        args += ["--listen", endpoint]
+    raise typer.Exit(router_main(args))
+
+
+@app.command()
+def gateway(
+    site: SiteArg,
+    shards: Annotated[int, typer.Option(min=1, help="Tracking shards to spread vehicles over")] = 1,
+    connect: ConnectOpt = None,
+) -> None:
+    """The gateway: validates field reports, routes them on, publishes refusals."""
+    from gateway.service import GatewayService
+    from services.runtime import configure_logging, serve
+
+    s = open_site(site)
+    configure_logging("gateway")
+
+    async def main(bus: Any) -> None:
+        await GatewayService(s, bus, shards=shards).run()
+
+    raise typer.Exit(serve("gateway", main, _bus_settings(connect)))
+
+
+@app.command()
+def tracking(
+    site: SiteArg,
+    shard: Annotated[list[int], typer.Option(help="Shard(s) this instance owns")] = [0],  # noqa: B006
+    shards: Annotated[int, typer.Option(min=1, help="Total number of shards")] = 1,
+    tick_ms: Annotated[int, typer.Option(min=1, max=1000)] = 30,
+    connect: ConnectOpt = None,
+) -> None:
+    """A tracking instance: one IMM / road tracker per vehicle of its shards."""
+    from services.runtime import configure_logging, serve
+    from services.tracking.service import TrackingService
+
+    s = open_site(site)
+    configure_logging("tracking")
+
+    async def main(bus: Any) -> None:
+        await TrackingService(
+            s,
+            bus,
+            shards=shard,
+            n_shards=shards,
+            tick_ms=tick_ms,
+            instance=f"tracking-{'-'.join(map(str, shard))}",
+        ).run()
+
+    raise typer.Exit(serve("tracking", main, _bus_settings(connect)))
+
+
+@app.command()
+def feed(
+    site: SiteArg,
+    vehicles: Annotated[int, typer.Option(min=1)] = 5,
+    duration: Annotated[float, typer.Option(min=1.0, help="Scenario seconds")] = 3600.0,
+    seed: Annotated[int, typer.Option()] = 0,
+    speed: Annotated[float, typer.Option(min=0.01, help="x real time")] = 1.0,
+    connect: ConnectOpt = None,
+) -> None:
+    """Simulated base stations and spot sensors, publishing on the bus in real time."""
+    from services.runtime import configure_logging, serve
+    from services.simulator.feed import feed as run_feed
+
+    s = open_site(site)
+    configure_logging("feed")
+
+    async def main(bus: Any) -> None:
+        sent = await run_feed(
+            s, bus, vehicles=vehicles, duration_s=duration, seed=seed, speed=speed
+        )
+        err.print(f"feed done: {dict(sent)}")
+
+    raise typer.Exit(serve("feed", main, _bus_settings(connect)))
 
 
 def main() -> None:

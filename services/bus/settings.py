@@ -1,0 +1,140 @@
+"""Bus settings: how a service's Zenoh session is opened, from the environment.
+
+Every service builds one ``BusSettings()`` in its ``main`` (environment prefix
+``PARKWISE_BUS_``; lists as JSON or comma-separated, e.g.
+``PARKWISE_BUS_CONNECT=tcp/127.0.0.1:7447``) and passes it to ``ZenohBus.open``.
+
+Defaults fit the one-machine platform: a client of the local router on
+``tcp/127.0.0.1:7447``, multicast scouting off (it does not cross containers and makes
+tests depend on the network), explicit endpoints everywhere.
+
+Refused as nonsense, at construction: a client without a connect endpoint or with listen
+endpoints (clients do not listen), a router that listens nowhere, a peer that can reach
+no one (no endpoint and no scouting), a user without a password or the reverse, and
+endpoints that are not ``<protocol>/<address>``.
+
+``to_config_dict()`` is the whole Zenoh configuration as plain data, one entry per block
+that ``to_zenoh_config()`` inserts (Zenoh rejects a sub-key of an unset block, so whole
+objects are inserted, as JSON5 text).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from .base import BusConfigError
+
+__all__ = ["BusSettings", "Mode"]
+
+Mode = Literal["client", "peer", "router"]
+_ENDPOINT = re.compile(r"[a-z][a-z0-9+-]*/\S+")
+Endpoints = Annotated[list[str], NoDecode]
+
+
+class BusSettings(BaseSettings):
+    """How to open a Zenoh session; see the module docstring."""
+
+    model_config = SettingsConfigDict(env_prefix="PARKWISE_BUS_", extra="forbid", frozen=True)
+
+    mode: Mode = "client"
+    connect: Endpoints = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    listen: Endpoints = Field(default_factory=list)
+    multicast_scouting: bool = False
+    user: str | None = None
+    password: SecretStr | None = None
+    auth_dictionary_file: Path | None = Field(
+        default=None, description="user:password lines a router checks clients against"
+    )
+    open_timeout_s: float = Field(default=5.0, gt=0, le=3600)
+    reconnect_initial_s: float = Field(default=0.25, gt=0, le=60)
+    reconnect_max_s: float = Field(default=1.0, gt=0, le=600)
+    query_timeout_s: float = Field(default=3.0, gt=0, le=3600)
+    queue_size: int = Field(default=1024, ge=1, le=10_000_000)
+
+    @field_validator("connect", "listen", mode="before")
+    @classmethod
+    def _split_endpoints(cls, value: object) -> object:
+        if isinstance(value, str):
+            text = value.strip()
+            if text.startswith("["):
+                return json.loads(text)
+            return [part.strip() for part in text.split(",") if part.strip()]
+        return value
+
+    @field_validator("connect", "listen")
+    @classmethod
+    def _check_endpoints(cls, value: list[str]) -> list[str]:
+        for endpoint in value:
+            if _ENDPOINT.fullmatch(endpoint) is None:
+                raise ValueError(
+                    f"endpoint {endpoint!r} is not <protocol>/<address>, e.g. tcp/127.0.0.1:7447"
+                )
+        return value
+
+    @model_validator(mode="after")
+    def _check_coherent(self) -> BusSettings:
+        if self.mode == "client":
+            if not self.connect:
+                raise ValueError("a client needs at least one connect endpoint (its router)")
+            if self.listen:
+                raise ValueError("a client does not listen: remove the listen endpoints")
+        if self.mode == "router" and not self.listen:
+            raise ValueError("a router needs at least one listen endpoint")
+        if (
+            self.mode == "peer"
+            and not self.listen
+            and not self.connect
+            and not self.multicast_scouting
+        ):
+            raise ValueError("a peer with no endpoint and no multicast scouting reaches no one")
+        if (self.user is None) != (self.password is None):
+            raise ValueError("user and password go together: set both or neither")
+        if self.user is not None and not self.user:
+            raise ValueError("user is empty")
+        if self.reconnect_initial_s > self.reconnect_max_s:
+            raise ValueError("reconnect_initial_s must not exceed reconnect_max_s")
+        return self
+
+    def to_config_dict(self) -> dict[str, Any]:
+        """The Zenoh configuration as ``{path: whole object}``, secrets in clear."""
+        conf: dict[str, Any] = {
+            "mode": self.mode,
+            "connect": {
+                "endpoints": list(self.connect),
+                "timeout_ms": round(self.open_timeout_s * 1000),
+                "retry": {
+                    "period_init_ms": round(self.reconnect_initial_s * 1000),
+                    "period_max_ms": round(self.reconnect_max_s * 1000),
+                    "period_increase_factor": 2.0,
+                },
+            },
+            "listen": {"endpoints": list(self.listen)},
+            "scouting/multicast": {"enabled": self.multicast_scouting},
+        }
+        usrpwd: dict[str, str] = {}
+        if self.user is not None and self.password is not None:
+            usrpwd["user"] = self.user
+            usrpwd["password"] = self.password.get_secret_value()
+        if self.auth_dictionary_file is not None:
+            usrpwd["dictionary_file"] = str(self.auth_dictionary_file)
+        if usrpwd:
+            conf["transport/auth/usrpwd"] = usrpwd
+        return conf
+
+    def to_zenoh_config(self) -> Any:
+        """A ``zenoh.Config`` for these settings; ``BusConfigError`` if Zenoh refuses it."""
+        import zenoh
+
+        config = zenoh.Config()
+        for path, value in self.to_config_dict().items():
+            try:
+                config.insert_json5(path, json.dumps(value))
+            except zenoh.ZError as exc:
+                raise BusConfigError(f"zenoh refused {path!r}: {exc}") from exc
+        return config

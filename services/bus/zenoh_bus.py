@@ -1,0 +1,450 @@
+"""Zenoh bus: the ``Bus`` contract over a real Zenoh session, with the asyncio bridge.
+
+Zenoh 1.x has no asyncio API: it calls Python callbacks on its own threads. The bridge
+is done here once:
+
+- Every Zenoh callback (subscriber, liveliness subscriber, queryable) only reads the
+  sample it was given (key, kind, payload bytes) and hands it to the event loop with
+  ``loop.call_soon_threadsafe(...)``. It never calls the session, never blocks, never
+  touches a queue from the wrong thread. If the loop is already closed the item is
+  dropped.
+- Samples land in a ``Subscription`` (bounded, drops the oldest and counts it), so a slow
+  consumer never blocks Zenoh's receive thread (a full ``FifoChannel`` would).
+- Queryable handlers run as tasks on the loop; replies (``reply`` / ``reply_err``) and
+  ``Query.drop()`` (which finalises the query for the querier) are sent from the loop.
+- ``query`` runs the blocking ``Session.get`` in a worker thread (``asyncio.to_thread``)
+  with consolidation off (every reply of every queryable is returned, as in
+  ``MemoryBus``) and a ``CancellationToken`` cancelled if the awaiting task is. Zenoh
+  reports a timeout as an error reply ``Timeout``, made either by this session (no
+  replier id) or by the remote runtime that routed the query (replier entity id 0, not a
+  queryable; which one wins is a race). Either marker is removed, and raised as
+  ``QueryTimeout`` when nothing else came back. Concurrent queries are bounded by the
+  default executor's threads.
+- Publishers are declared once per (key, reliability) and reused (an LRU of
+  ``max_publishers``). ``reliable=True`` uses ``CongestionControl.BLOCK``: a full
+  transmit queue blocks ``publish`` (back-pressure on the loop, bounded by Zenoh's
+  ``wait_before_close``) instead of losing the message; ``reliable=False`` uses ``DROP``.
+- ``close()`` undeclares everything and closes the session (in a thread). Zenoh runs
+  Python callbacks on non-daemon threads, so a session left open hangs interpreter exit
+  (``threading`` joins those threads first). As a safety net for a service that dies
+  without closing its bus, sessions still open at exit are closed (and logged) by a hook
+  that ``threading`` runs before it joins its threads; ``async with`` remains the rule.
+
+Local delivery: Zenoh delivers a session's own publications to that session's matching
+subscribers directly, bypassing the router and its access control, and answers its own
+queries from its own queryables. The adapter keeps that behaviour (it is also what
+``MemoryBus`` does), because a service that subscribes to what it publishes expects to
+see it. ``subscribe(..., local=False)`` declares the subscriber with
+``allowed_origin=Locality.REMOTE`` for the cases where only other processes count (and
+where ACLs must be the only way in).
+
+Errors: ``zenoh.ZError`` never escapes; it becomes ``BusConnectError`` at open,
+``BusConfigError`` for a refused configuration, and ``BusError`` elsewhere.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import atexit
+import collections
+import contextlib
+import logging
+import threading
+from collections.abc import Callable
+from types import TracebackType
+from typing import Any, Self
+
+import zenoh
+
+from shared.keys import parse_selector
+
+from .base import (
+    BusClosed,
+    BusConnectError,
+    BusError,
+    LivelinessEvent,
+    Query,
+    Queryable,
+    QueryHandler,
+    QueryTimeout,
+    Reply,
+    Sample,
+    Subscription,
+    Token,
+    answer,
+    check_key,
+    check_key_expr,
+    poll_until,
+)
+from .settings import BusSettings
+
+__all__ = ["ZenohBus"]
+
+logger = logging.getLogger(__name__)
+
+_TIMEOUT_MARKER = b"Timeout"
+_open_sessions: set[Any] = set()
+_exit_hook_lock = threading.Lock()
+_exit_hook_registered = False
+
+
+def _close_sessions_left_open() -> None:
+    """At interpreter exit, before non-daemon threads are joined: close what is open."""
+    while _open_sessions:
+        session = _open_sessions.pop()
+        logger.warning("closing a Zenoh session that was left open at exit")
+        with contextlib.suppress(zenoh.ZError):
+            session.close()
+
+
+def _track_session(session: Any) -> None:
+    global _exit_hook_registered
+    with _exit_hook_lock:
+        if not _exit_hook_registered:
+            # threading._register_atexit runs before threading joins non-daemon threads
+            # (atexit runs after, too late); it is private, so fall back if it goes away.
+            register = getattr(threading, "_register_atexit", atexit.register)
+            register(_close_sessions_left_open)
+            _exit_hook_registered = True
+        _open_sessions.add(session)
+
+
+def _convert_reply(reply: Any) -> Reply | None:
+    """A Zenoh reply as a ``Reply``; None for Zenoh's own timeout marker (worker thread)."""
+    ok = reply.ok
+    if ok is not None:
+        return Reply(str(ok.key_expr), ok.payload.to_bytes())
+    err = reply.err
+    payload = err.payload.to_bytes() if err is not None else b""
+    replier = reply.replier_id
+    if payload == _TIMEOUT_MARKER and (replier is None or int(replier.eid) == 0):
+        return None
+    return Reply(None, payload, ok=False)
+
+
+class ZenohBus:
+    """The ``Bus`` over one Zenoh session; see the module docstring."""
+
+    def __init__(
+        self,
+        session: Any,
+        loop: asyncio.AbstractEventLoop,
+        *,
+        queue_size: int = 1024,
+        query_timeout_s: float = 3.0,
+        max_publishers: int = 1024,
+    ) -> None:
+        self._session = session
+        self._loop = loop
+        _track_session(session)
+        self.queue_size = queue_size
+        self.query_timeout_s = query_timeout_s
+        self._max_publishers = max_publishers
+        self._publishers: collections.OrderedDict[tuple[str, bool], Any] = collections.OrderedDict()
+        self._subs: set[Subscription[Sample] | Subscription[LivelinessEvent]] = set()
+        self._declarations: set[Token | Queryable] = set()
+        self._tasks: set[asyncio.Task[None]] = set()
+        self._closed = False
+
+    @classmethod
+    async def open(cls, settings: BusSettings) -> ZenohBus:
+        """Open a session as ``settings`` say (off the loop: it may wait for the router)."""
+        config = settings.to_zenoh_config()
+        try:
+            session = await asyncio.to_thread(zenoh.open, config)
+        except zenoh.ZError as exc:
+            raise BusConnectError(
+                f"cannot open a {settings.mode} session (connect={settings.connect}, "
+                f"listen={settings.listen}): {exc}"
+            ) from exc
+        return cls(
+            session,
+            asyncio.get_running_loop(),
+            queue_size=settings.queue_size,
+            query_timeout_s=settings.query_timeout_s,
+        )
+
+    @property
+    def closed(self) -> bool:
+        """Whether the bus is closed."""
+        return self._closed
+
+    @property
+    def session(self) -> Any:
+        """The underlying ``zenoh.Session`` (for diagnostics; prefer the bus API)."""
+        return self._session
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise BusClosed("the bus is closed")
+
+    def _handoff(self, fn: Callable[..., None], *args: Any) -> None:
+        """From a Zenoh thread: schedule ``fn(*args)`` on the loop, and nothing else."""
+        with contextlib.suppress(RuntimeError):  # the loop is closed: shutting down
+            self._loop.call_soon_threadsafe(fn, *args)
+
+    # --- publish ------------------------------------------------------------------------
+
+    def _publisher(self, key: str, reliable: bool) -> Any:
+        slot = (key, reliable)
+        publisher = self._publishers.get(slot)
+        if publisher is not None:
+            self._publishers.move_to_end(slot)
+            return publisher
+        check_key(key)
+        congestion = zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP
+        try:
+            publisher = self._session.declare_publisher(key, congestion_control=congestion)
+        except zenoh.ZError as exc:
+            raise BusError(f"cannot declare a publisher on {key!r}: {exc}") from exc
+        self._publishers[slot] = publisher
+        if len(self._publishers) > self._max_publishers:
+            _, oldest = self._publishers.popitem(last=False)
+            self._undeclare(oldest, "publisher")
+        return publisher
+
+    async def publish(self, key: str, payload: bytes, *, reliable: bool = True) -> None:
+        """Publish on ``key`` through its (cached) publisher."""
+        self._check_open()
+        publisher = self._publisher(key, reliable)
+        try:
+            publisher.put(payload)
+        except zenoh.ZError as exc:
+            raise BusError(f"cannot publish on {key!r}: {exc}") from exc
+
+    # --- subscribe --------------------------------------------------------------------
+
+    def subscribe(
+        self, key_expr: str, *, queue_size: int | None = None, local: bool = True
+    ) -> Subscription[Sample]:
+        """Receive every publication matching ``key_expr`` into a bounded queue."""
+        self._check_open()
+        check_key_expr(key_expr)
+        size = self.queue_size if queue_size is None else queue_size
+        zsub: Any = None
+
+        def on_close() -> None:
+            self._subs.discard(subscription)
+            if zsub is not None:
+                self._undeclare(zsub, "subscriber")
+
+        subscription: Subscription[Sample] = Subscription(key_expr, size, on_close)
+        deliver = subscription.deliver
+        put_kind = zenoh.SampleKind.PUT
+
+        def on_sample(sample: Any) -> None:  # Zenoh thread
+            if sample.kind == put_kind:
+                self._handoff(deliver, Sample(str(sample.key_expr), sample.payload.to_bytes()))
+
+        origin = None if local else zenoh.Locality.REMOTE
+        try:
+            zsub = self._session.declare_subscriber(key_expr, on_sample, allowed_origin=origin)
+        except zenoh.ZError as exc:
+            raise BusError(f"cannot subscribe to {key_expr!r}: {exc}") from exc
+        self._subs.add(subscription)
+        return subscription
+
+    def _undeclare(self, zobject: Any, what: str) -> None:
+        try:
+            zobject.undeclare()
+        except zenoh.ZError as exc:  # the session is already closed: nothing to withdraw
+            logger.debug("undeclaring a %s failed: %s", what, exc)
+
+    # --- query / queryable ----------------------------------------------------------------
+
+    async def query(
+        self, selector: str, payload: bytes | None = None, *, timeout_s: float | None = None
+    ) -> list[Reply]:
+        """Ask every matching queryable; see ``base`` for the outcomes."""
+        self._check_open()
+        key_expr, _ = parse_selector(selector)
+        check_key_expr(key_expr)
+        timeout = self.query_timeout_s if timeout_s is None else timeout_s
+        cancel: Any = zenoh.CancellationToken()
+        session = self._session
+
+        def blocking_get() -> tuple[list[Reply], bool]:
+            replies: list[Reply] = []
+            timed_out = False
+            for raw in session.get(
+                selector,
+                payload=payload,
+                timeout=timeout,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                cancellation_token=cancel,
+            ):
+                reply = _convert_reply(raw)
+                if reply is None:
+                    timed_out = True
+                else:
+                    replies.append(reply)
+            return replies, timed_out
+
+        try:
+            replies, timed_out = await asyncio.to_thread(blocking_get)
+        except asyncio.CancelledError:
+            cancel.cancel()
+            raise
+        except zenoh.ZError as exc:
+            raise BusError(f"query {selector!r} failed: {exc}") from exc
+        if timed_out and not replies:
+            raise QueryTimeout(f"no reply to {selector!r} within {timeout} s")
+        return replies
+
+    def declare_queryable(self, key_expr: str, handler: QueryHandler) -> Queryable:
+        """Answer queries matching ``key_expr``: each query runs ``handler`` on the loop."""
+        self._check_open()
+        check_key_expr(key_expr)
+
+        def on_query(zquery: Any) -> None:  # Zenoh thread
+            self._handoff(self._start_answer, handler, zquery)
+
+        try:
+            zqueryable = self._session.declare_queryable(key_expr, on_query)
+        except zenoh.ZError as exc:
+            raise BusError(f"cannot declare a queryable on {key_expr!r}: {exc}") from exc
+
+        def on_close() -> None:
+            self._declarations.discard(queryable)
+            self._undeclare(zqueryable, "queryable")
+
+        queryable = Queryable(key_expr, on_close)
+        self._declarations.add(queryable)
+        return queryable
+
+    def _start_answer(self, handler: QueryHandler, zquery: Any) -> None:
+        if self._closed:
+            zquery.drop()
+            return
+        task = self._loop.create_task(self._answer(handler, zquery))
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    async def _answer(self, handler: QueryHandler, zquery: Any) -> None:
+        try:
+            zpayload = zquery.payload
+            query = Query(
+                key=str(zquery.key_expr),
+                params=parse_selector(f"?{zquery.parameters}")[1],
+                payload=None if zpayload is None else zpayload.to_bytes(),
+            )
+            for reply in await answer(handler, query):
+                try:
+                    if reply.ok:
+                        zquery.reply(reply.key, reply.payload)
+                    else:
+                        zquery.reply_err(reply.payload)
+                except zenoh.ZError as exc:
+                    logger.warning("cannot reply to %s: %s", query.key, exc)
+                    zquery.reply_err(f"reply refused by zenoh: {exc}".encode())
+        except zenoh.ZError as exc:
+            logger.warning("cannot answer a query: %s", exc)
+        finally:
+            try:
+                zquery.drop()
+            except zenoh.ZError as exc:
+                logger.debug("dropping a query failed: %s", exc)
+
+    # --- liveliness -----------------------------------------------------------------------
+
+    def declare_token(self, key: str) -> Token:
+        """Declare a liveliness token; it goes away on ``close()`` or with the process."""
+        self._check_open()
+        check_key(key)
+        try:
+            ztoken = self._session.liveliness().declare_token(key)
+        except zenoh.ZError as exc:
+            raise BusError(f"cannot declare a token on {key!r}: {exc}") from exc
+
+        def on_close() -> None:
+            self._declarations.discard(token)
+            self._undeclare(ztoken, "token")
+
+        token = Token(key, on_close)
+        self._declarations.add(token)
+        return token
+
+    def watch_liveliness(
+        self, key_expr: str, *, history: bool = True, queue_size: int | None = None
+    ) -> Subscription[LivelinessEvent]:
+        """Follow tokens matching ``key_expr`` (existing ones first when ``history``)."""
+        self._check_open()
+        check_key_expr(key_expr)
+        zsub: Any = None
+
+        def on_close() -> None:
+            self._subs.discard(subscription)
+            if zsub is not None:
+                self._undeclare(zsub, "liveliness subscriber")
+
+        subscription: Subscription[LivelinessEvent] = Subscription(key_expr, queue_size, on_close)
+        deliver = subscription.deliver
+        put_kind = zenoh.SampleKind.PUT
+
+        def on_change(sample: Any) -> None:  # Zenoh thread
+            self._handoff(deliver, LivelinessEvent(str(sample.key_expr), sample.kind == put_kind))
+
+        try:
+            zsub = self._session.liveliness().declare_subscriber(
+                key_expr, on_change, history=history
+            )
+        except zenoh.ZError as exc:
+            raise BusError(f"cannot watch liveliness of {key_expr!r}: {exc}") from exc
+        self._subs.add(subscription)
+        return subscription
+
+    # --- matching ------------------------------------------------------------------------
+
+    async def wait_for_subscribers(self, key: str, *, timeout_s: float) -> bool:
+        """Wait until the router (or a peer) knows a subscriber matching ``key``."""
+        self._check_open()
+        publisher = self._publisher(key, True)
+        return await poll_until(lambda: bool(publisher.matching_status.matching), timeout_s)
+
+    async def wait_for_queryables(self, key_expr: str, *, timeout_s: float) -> bool:
+        """Wait until a queryable matching ``key_expr`` is known to this session."""
+        self._check_open()
+        check_key_expr(key_expr)
+        try:
+            querier = self._session.declare_querier(key_expr)
+        except zenoh.ZError as exc:
+            raise BusError(f"cannot declare a querier on {key_expr!r}: {exc}") from exc
+        try:
+            return await poll_until(lambda: bool(querier.matching_status.matching), timeout_s)
+        finally:
+            self._undeclare(querier, "querier")
+
+    # --- close ----------------------------------------------------------------------------
+
+    async def close(self) -> None:
+        """Undeclare everything, finish pending answers, close the session."""
+        if self._closed:
+            return
+        self._closed = True
+        for subscription in list(self._subs):
+            subscription.close()
+        for declaration in list(self._declarations):
+            declaration.close()
+        for task in list(self._tasks):
+            task.cancel()
+        if self._tasks:
+            await asyncio.gather(*self._tasks, return_exceptions=True)
+        while self._publishers:
+            _, publisher = self._publishers.popitem()
+            self._undeclare(publisher, "publisher")
+        _open_sessions.discard(self._session)
+        try:
+            await asyncio.to_thread(self._session.close)
+        except zenoh.ZError as exc:
+            raise BusError(f"closing the session failed: {exc}") from exc
+
+    async def __aenter__(self) -> Self:
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        await self.close()
