@@ -27,7 +27,7 @@ test-fast: setup
 	$(VENV)/bin/pytest -q -m "not slow"
 
 run: setup
-	$(VENV)/bin/parkwise demo
+	$(VENV)/bin/parkwise run
 
 bench: setup
 	$(VENV)/bin/parkwise bench speed

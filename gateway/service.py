@@ -53,6 +53,7 @@ class GatewayService:
         self.validator = FieldValidator(site, limits)
         self.clock_ms = clock_ms
         self.counters: Counter[str] = self.validator.counters
+        self._last_stats_ms = 0
 
     async def handle(self, key: str, payload: bytes) -> bool:
         """Handle one field message; whether it was accepted."""
@@ -100,8 +101,18 @@ class GatewayService:
 
     async def run(self) -> None:
         """Consume the site's field reports until the subscription ends."""
+        try:
+            await self._serve()
+        finally:
+            log.info("final stats", extra=dict(self.counters))
+
+    async def _serve(self) -> None:
         with self.bus.subscribe(self.keys.field_reports(), local=False) as samples:
             async for sample in samples:
+                now = self.clock_ms()
+                if now - self._last_stats_ms >= 10_000:
+                    self._last_stats_ms = now
+                    log.info("stats", extra=dict(self.counters))
                 try:
                     await self.handle(sample.key, bytes(sample.payload))
                 except Exception:  # a bug must not stop the door for field data

@@ -313,6 +313,32 @@ def feed(
     raise typer.Exit(serve("feed", main, _bus_settings(connect)))
 
 
+@app.command()
+def run(
+    site: Annotated[str, typer.Argument(help="Site file or shipped site id")] = "uab-campus",
+    vehicles: Annotated[int, typer.Option(min=1, help="Simulated vehicles")] = 5,
+    shards: Annotated[int, typer.Option(min=1, help="Tracking shards")] = 1,
+    listen: Annotated[str, typer.Option(help="Router endpoint")] = "tcp/127.0.0.1:7447",
+    no_feed: Annotated[bool, typer.Option("--no-feed", help="Without the simulated feed")] = False,
+    for_seconds: Annotated[
+        float | None, typer.Option(help="Stop after this long (default: until Ctrl-C)")
+    ] = None,
+) -> None:
+    """The local platform: router, gateway, tracking and a live simulated feed."""
+    from services.launcher import Platform, platform_services
+
+    open_site(site)
+    specs = platform_services(site, listen, vehicles=vehicles, shards=shards, feed=not no_feed)
+    platform = Platform(specs, listen)
+    try:
+        platform.start()
+    except RuntimeError as exc:
+        platform.stop()
+        err.print(f"[red]{exc}[/]")
+        raise typer.Exit(1) from exc
+    raise typer.Exit(platform.watch(for_seconds))
+
+
 def main() -> None:
     app()
 

@@ -30,6 +30,12 @@ def _wall_ms() -> int:
     return time.time_ns() // 1_000_000
 
 
+async def _sleep_until(monotonic_s: float) -> None:
+    delay = monotonic_s - time.monotonic()
+    if delay > 0:
+        await asyncio.sleep(delay)
+
+
 async def feed(
     site: Site,
     bus: Bus,
@@ -40,13 +46,17 @@ async def feed(
     speed: float = 1.0,
     mean_dwell_s: float = 300.0,
     occupancy: bool = True,
+    start_within_s: float = 5.0,
 ) -> Counter[str]:
     """Publish until the scenario ends; returns what was sent, by kind."""
     if speed <= 0:
         raise ValueError("speed must be positive")
     keys = SiteKeys(site.id)
     start_ms = _wall_ms()
-    scen = dataclasses.replace(random_scenario(site, vehicles, duration_s, seed), start_ms=start_ms)
+    scen = dataclasses.replace(
+        random_scenario(site, vehicles, duration_s, seed, stagger_s=start_within_s),
+        start_ms=start_ms,
+    )
     rng = np.random.default_rng([seed, 99])
     sensors = [s.id for s in site.sensors]
     occupied = {s: bool(rng.random() < 0.6) for s in sensors}
@@ -75,14 +85,13 @@ async def feed(
     next_change = rng.exponential(1.0 / rate_per_s) if rate_per_s else float("inf")
     for t_ms, kind, payload in simulate_payloads(scen):
         t_s = t_ms / 1000.0
-        while next_change <= t_s:
+        while next_change <= t_s:  # spot changes due before this message, each on time
+            await _sleep_until(loop_start + next_change / speed)
             sensor = sensors[int(rng.integers(len(sensors)))]
             occupied[sensor] = not occupied[sensor]
             await occupancy_report(sensor, start_ms + int(next_change * 1000 / speed))
             next_change += rng.exponential(1.0 / rate_per_s)
-        delay = loop_start + t_s / speed - time.monotonic()
-        if delay > 0:
-            await asyncio.sleep(delay)
+        await _sleep_until(loop_start + t_s / speed)
         if speed != 1.0:  # stamp on the wall clock when running faster or slower
             payload = {**payload, "ts_ms": start_ms + int(t_ms / speed)}
         if kind == "rssi":

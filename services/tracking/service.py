@@ -63,6 +63,7 @@ class TrackingService:
         self.tracker = Tracker(site, config)
         self.counters: Counter[str] = Counter()
         self._tokens: list[Token] = []
+        self._last_stats_ms = 0
 
     async def step(self, samples: Sequence[Sample]) -> int:
         """Apply one tick's measurements; returns the number of estimates published."""
@@ -84,6 +85,16 @@ class TrackingService:
     async def housekeeping(self, now_ms: int) -> None:
         """Coast and delete silent tracks; publish the coasting predictions."""
         self.tracker.tick(now_ms)
+        if now_ms - self._last_stats_ms >= 10_000:
+            self._last_stats_ms = now_ms
+            log.info(
+                "stats",
+                extra={
+                    "tracks": len(self.tracker.lifecycle.tracks),
+                    **dict(self.counters),
+                    **dict(self.tracker.counters),
+                },
+            )
         for est in self.tracker.coast(now_ms):
             await self.bus.publish(self.keys.track(est.vehicle), encode(est))
             self.counters["coasting_estimates"] += 1
@@ -129,6 +140,14 @@ class TrackingService:
                     self.counters["internal_errors"] += 1
                     log.exception("tracking tick failed")
         finally:
+            log.info(
+                "final stats",
+                extra={
+                    "tracks": len(self.tracker.lifecycle.tracks),
+                    **dict(self.counters),
+                    **dict(self.tracker.counters),
+                },
+            )
             for t in pumps:
                 t.cancel()
             for s in subs:

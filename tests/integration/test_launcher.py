@@ -1,0 +1,66 @@
+"""`parkwise run`: every service its own process, prefixed logs, a clean stop, deaths reported."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+from rich.console import Console
+
+from services.launcher import Platform, ServiceSpec
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def test_platform_runs_every_service_and_stops_cleanly() -> None:
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "run",
+            "--listen",
+            _free_endpoint(),
+            "--vehicles",
+            "2",
+            "--for-seconds",
+            "12",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=90,
+        cwd=ROOT,
+    )
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    lines = out.stdout.splitlines()
+    for name in ("router", "gateway", "tracking-0", "feed"):
+        mine = [ln for ln in lines if ln.startswith(name)]
+        assert mine, f"no output from {name}"
+    stats = [ln for ln in lines if '"final stats"' in ln]
+    assert any(ln.startswith("tracking-0") and '"estimates"' in ln for ln in stats), stats
+    assert any(ln.startswith("gateway") and '"accepted_rssi"' in ln for ln in stats), stats
+    assert sum('"stopped"' in ln or "router stopped" in ln for ln in lines) == 4
+
+
+def test_a_service_that_dies_is_reported_and_stops_the_platform(tmp_path: Path) -> None:
+    endpoint = _free_endpoint()
+    console = Console(file=(tmp_path / "out.txt").open("w"), width=200)
+    specs = [
+        ServiceSpec("router", ("router", "--listen", endpoint)),
+        ServiceSpec("broken", ("site", "check", str(tmp_path / "missing.geojson"))),
+    ]
+    platform = Platform(specs, endpoint, console=console)
+    platform.start()
+    status = platform.watch(for_seconds=30)
+    console.file.close()
+    text = (tmp_path / "out.txt").read_text()
+    assert status != 0 and "broken exited with status" in text
+    assert all(p.poll() is not None for p in platform.procs.values())
