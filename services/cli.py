@@ -289,6 +289,32 @@ def tracking(
 
 
 @app.command()
+def parking(
+    site: SiteArg,
+    database_url: Annotated[
+        str, typer.Option(envvar="DATABASE_URL", help="SQLAlchemy URL (SQLite file by default)")
+    ] = "sqlite:///var/parkwise.db",
+    connect: ConnectOpt = None,
+) -> None:
+    """The parking service: occupancy, zone counts, panels and guidance, persisted."""
+    from services.parking.service import ParkingService
+    from services.parking.store import make_engine, migrate
+    from services.runtime import configure_logging, serve
+
+    s = open_site(site)
+    configure_logging("parking")
+    if database_url.startswith("sqlite:///"):
+        Path(database_url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
+    engine = make_engine(database_url)
+    migrate(engine)
+
+    async def main(bus: Any) -> None:
+        await ParkingService(s, bus, engine).run()
+
+    raise typer.Exit(serve("parking", main, _bus_settings(connect)))
+
+
+@app.command()
 def feed(
     site: SiteArg,
     vehicles: Annotated[int, typer.Option(min=1)] = 5,

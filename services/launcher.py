@@ -56,6 +56,7 @@ def platform_services(
                 f"tracking-{k}", ("tracking", site, "--shard", str(k), "--shards", str(shards))
             )
         )
+    out.append(ServiceSpec("parking", ("parking", site)))
     if feed:
         out.append(
             ServiceSpec("feed", ("feed", site, "--vehicles", str(vehicles), "--speed", str(speed)))

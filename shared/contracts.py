@@ -27,12 +27,16 @@ __all__ = [
     "SCHEMA_VERSION",
     "ContractError",
     "GroundTruth",
+    "GuidanceAnswer",
     "OccupancyReport",
+    "PanelState",
     "Reject",
     "RssiReading",
     "RssiReport",
+    "SpotState",
     "TrackEstimate",
     "TrackStatus",
+    "ZoneState",
     "decode",
     "encode",
     "validate",
@@ -229,6 +233,70 @@ class Reject(_Contract):
             ]
         }
     )
+
+
+SpotStatus = Literal["free", "occupied", "unknown", "closed"]
+ZoneStatusName = Literal["spacesAvailable", "almostFull", "full"]
+
+
+class SpotState(_Contract):
+    """A spot's status after a change (parking to everyone)."""
+
+    v: Literal[1] = 1
+    spot: Identifier
+    zone: Identifier
+    status: SpotStatus
+    ts_ms: EpochMs
+    cause: str = Field(max_length=32)
+
+
+class ZoneState(_Contract):
+    """A zone's counts, DATEX II-style status and trend."""
+
+    v: Literal[1] = 1
+    zone: Identifier
+    total: int = Field(ge=0)
+    free: int = Field(ge=0)
+    occupied: int = Field(ge=0)
+    unknown: int = Field(ge=0)
+    closed: int = Field(ge=0)
+    occupancy: float = Field(ge=0.0, le=1.0)
+    status: ZoneStatusName
+    trend: Literal["increasing", "decreasing", "stable"]
+    ts_ms: EpochMs
+
+
+class PanelLineState(_Contract):
+    zone: Identifier
+    arrow: Literal["left", "right", "straight"]
+    free: int = Field(ge=0)
+    status: ZoneStatusName
+
+
+class PanelState(_Contract):
+    """What a guidance panel shows."""
+
+    v: Literal[1] = 1
+    panel: Identifier
+    name: str = Field(max_length=200)
+    lines: tuple[PanelLineState, ...]
+    ts_ms: EpochMs
+
+
+class GuidanceAnswer(_Contract):
+    """The best free spot for a vehicle, the route to it, and the hold on it."""
+
+    v: Literal[1] = 1
+    vehicle: Identifier
+    spot: Identifier
+    zone: Identifier
+    spot_lat: float = Field(ge=-90.0, le=90.0)
+    spot_lon: float = Field(ge=-180.0, le=180.0)
+    distance_m: float = Field(ge=0.0)
+    eta_s: float = Field(ge=0.0)
+    route_latlon: tuple[tuple[float, float], ...]
+    roads: tuple[Identifier, ...]
+    hold_expires_ms: EpochMs | None
 
 
 def encode(message: BaseModel) -> bytes:

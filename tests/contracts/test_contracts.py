@@ -23,7 +23,17 @@ from shared.contracts import (
 )
 
 SNAPSHOTS = Path(__file__).parent / "schemas"
-CONTRACTS = [RssiReport, OccupancyReport, TrackEstimate, GroundTruth, Reject]
+CONTRACTS = [
+    RssiReport,
+    OccupancyReport,
+    TrackEstimate,
+    GroundTruth,
+    Reject,
+    contracts.SpotState,
+    contracts.ZoneState,
+    contracts.PanelState,
+    contracts.GuidanceAnswer,
+]
 
 FIRMWARE_RSSI = (
     b'{"v": 1, "station": "obu-17", "vehicle": "car-17", "seq": 42, "ts_ms": 1765533600123,'

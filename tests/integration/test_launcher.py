@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import socket
 import subprocess
 import sys
@@ -20,7 +21,8 @@ def _free_endpoint() -> str:
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
-def test_platform_runs_every_service_and_stops_cleanly() -> None:
+def test_platform_runs_every_service_and_stops_cleanly(tmp_path: Path) -> None:
+    env = {**os.environ, "DATABASE_URL": f"sqlite:///{tmp_path / 'parking.db'}"}
     out = subprocess.run(
         [
             sys.executable,
@@ -38,16 +40,18 @@ def test_platform_runs_every_service_and_stops_cleanly() -> None:
         text=True,
         timeout=90,
         cwd=ROOT,
+        env=env,
     )
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     lines = out.stdout.splitlines()
-    for name in ("router", "gateway", "tracking-0", "feed"):
+    for name in ("router", "gateway", "tracking-0", "parking", "feed"):
         mine = [ln for ln in lines if ln.startswith(name)]
         assert mine, f"no output from {name}"
     stats = [ln for ln in lines if '"final stats"' in ln]
     assert any(ln.startswith("tracking-0") and '"estimates"' in ln for ln in stats), stats
     assert any(ln.startswith("gateway") and '"accepted_rssi"' in ln for ln in stats), stats
-    assert sum('"stopped"' in ln or "router stopped" in ln for ln in lines) == 4
+    assert sum('"stopped"' in ln or "router stopped" in ln for ln in lines) == 5
+    assert any(ln.startswith("parking") and '"changes"' in ln for ln in stats), stats
 
 
 def test_a_service_that_dies_is_reported_and_stops_the_platform(tmp_path: Path) -> None:
