@@ -43,9 +43,13 @@ def _free_port() -> int:
 
 @pytest.fixture
 def platform(tmp_path: Path) -> Iterator[str]:
-    """Router + gateway + tracking shards 0 and 1 of 2; yields the router endpoint."""
+    """Router, gateway, tracking shards 0 and 1 of 2, parking; yields the router endpoint."""
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    env = {**os.environ, "PARKWISE_BUS_CONNECT": f'["{endpoint}"]'}
+    env = {
+        **os.environ,
+        "PARKWISE_BUS_CONNECT": f'["{endpoint}"]',
+        "DATABASE_URL": f"sqlite:///{tmp_path / 'parking.db'}",
+    }
     env.pop("PARKWISE_BUS_LISTEN", None)
     exe = [sys.executable, "-m", "services.cli"]
     procs: list[subprocess.Popen[bytes]] = []
@@ -70,6 +74,7 @@ def platform(tmp_path: Path) -> Iterator[str]:
     start("gateway", "gateway", "uab-campus", "--shards", "2")
     start("tracking-0", "tracking", "uab-campus", "--shard", "0", "--shards", "2")
     start("tracking-1", "tracking", "uab-campus", "--shard", "1", "--shards", "2")
+    start("parking", "parking", "uab-campus")
     try:
         yield endpoint
     finally:
@@ -84,7 +89,9 @@ def platform(tmp_path: Path) -> Iterator[str]:
                 p.wait()
         for log in logs:
             log.close()
-        for p, name in zip(procs, ["router", "gateway", "tracking-0", "tracking-1"], strict=True):
+        for p, name in zip(
+            procs, ["router", "gateway", "tracking-0", "tracking-1", "parking"], strict=True
+        ):
             # a clean stop on SIGTERM, not a crash
             assert p.returncode == 0, (name, (tmp_path / f"{name}.log").read_text()[-2000:])
 
@@ -167,5 +174,60 @@ def test_reports_in_tracks_out_bad_input_refused(platform: str) -> None:
         assert reasons == Counter(
             {"malformed_json": 2, "schema": 1, "unknown_sensor": 1, "oversized": 1, "duplicate": 1}
         ), reasons
+
+    asyncio.run(scenario())
+
+
+def test_occupancy_in_zone_counts_and_guidance_out(platform: str) -> None:
+    from shared.contracts import GuidanceAnswer, ZoneState
+    from shared.keys import selector
+
+    async def scenario() -> None:
+        bus = await ZenohBus.open(BusSettings(connect=[platform]))
+        try:
+            zones = bus.subscribe(KEYS.zones(), queue_size=10_000)
+            assert await bus.wait_for_queryables(KEYS.guidance(), timeout_s=20)
+            assert await bus.wait_for_subscribers(KEYS.occupancy_report("S01"), timeout_s=20)
+            now = time.time_ns() // 1_000_000
+            free = {"S03", "S07"}  # spots A03 and A07 of zone Z1
+            for s in SITE.sensors:
+                msg = {
+                    "v": 1,
+                    "sensor": s.id,
+                    "seq": 1,
+                    "ts_ms": now,
+                    "occupied": s.id not in free,
+                    "battery_v": 3.0,
+                }
+                await bus.publish(KEYS.occupancy_report(s.id), orjson.dumps(msg))
+            await bus.publish(KEYS.occupancy_report("S01"), b'{"v": 1, "sensor": "S01"')
+            last: dict[str, ZoneState] = {}
+            async with asyncio.timeout(15):
+                while not (
+                    last.get("Z1")
+                    and last["Z1"].free == 2
+                    and last.get("Z2")
+                    and last["Z2"].unknown == 0
+                ):
+                    z = decode(ZoneState, (await zones.recv()).payload)
+                    last[z.zone] = z
+            assert last["Z2"].free == 0 and last["Z2"].status == "full"
+            ask = {"x": 1.0, "y": 1.0, "heading": 49.0}
+            a = decode(
+                GuidanceAnswer,
+                (await bus.query(selector(KEYS.guidance(), {"vehicle": "car-a", **ask})))[
+                    0
+                ].unwrap(),
+            )
+            b = decode(
+                GuidanceAnswer,
+                (await bus.query(selector(KEYS.guidance(), {"vehicle": "car-b", **ask})))[
+                    0
+                ].unwrap(),
+            )
+            assert {a.spot, b.spot} == {"A03", "A07"} and a.spot == "A03"
+            assert a.distance_m < b.distance_m and a.hold_expires_ms is not None
+        finally:
+            await bus.close()
 
     asyncio.run(scenario())
