@@ -16,6 +16,7 @@ import logging
 import time
 from collections import Counter
 from collections.abc import Callable
+from typing import Any
 
 from gateway.validation import FieldValidator, GatewayLimits, Refusal
 from services.bus import Bus
@@ -43,6 +44,7 @@ class GatewayService:
         shards: int = 1,
         limits: GatewayLimits | None = None,
         clock_ms: Callable[[], int] = _wall_ms,
+        queue_size: int = 200_000,
     ) -> None:
         if shards < 1:
             raise ValueError("shards must be >= 1")
@@ -54,6 +56,8 @@ class GatewayService:
         self.clock_ms = clock_ms
         self.counters: Counter[str] = self.validator.counters
         self._last_stats_ms = 0
+        self.queue_size = queue_size
+        self._subscription: Any = None
 
     async def handle(self, key: str, payload: bytes) -> bool:
         """Handle one field message; whether it was accepted."""
@@ -104,10 +108,16 @@ class GatewayService:
         try:
             await self._serve()
         finally:
+            if self._subscription is not None:
+                self.counters["dropped_queue_full"] = self._subscription.dropped
             log.info("final stats", extra=dict(self.counters))
 
     async def _serve(self) -> None:
-        with self.bus.subscribe(self.keys.field_reports(), local=False) as samples:
+        # a deep queue absorbs bursts of field traffic; what overflows it is counted
+        with self.bus.subscribe(
+            self.keys.field_reports(), local=False, queue_size=self.queue_size
+        ) as samples:
+            self._subscription = samples
             async for sample in samples:
                 now = self.clock_ms()
                 if now - self._last_stats_ms >= 10_000:

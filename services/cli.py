@@ -154,6 +154,16 @@ def bench_accuracy(
     emit_json_line(result)
 
 
+@bench_app.command("gateway")
+def bench_gateway(
+    reports: Annotated[int, typer.Option(min=100)] = 20_000,
+) -> None:
+    """Accepted reports per second through the gateway against a bare Zenoh relay."""
+    from services.bench import gateway
+
+    emit_json_line(gateway.run(reports=reports, console=Console()))
+
+
 @bench_app.command("guidance")
 def bench_guidance(
     spots: Annotated[int, typer.Option(min=100)] = 50_000,
