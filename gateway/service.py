@@ -57,6 +57,8 @@ class GatewayService:
         self.counters: Counter[str] = self.validator.counters
         self._last_stats_ms = 0
         self.queue_size = queue_size
+        self._sources: dict[str, str] = {}
+        self._meas_keys: dict[str, str] = {}
         self._subscription: Any = None
 
     async def handle(self, key: str, payload: bytes) -> bool:
@@ -64,15 +66,22 @@ class GatewayService:
         now = self.clock_ms()
         try:
             if "/field/rssi/" in key:
-                station = parse_rssi_report(key).station
+                station = self._source_of(key, parse_rssi_report)
                 out_r = self.validator.check_rssi(payload, now, station)
                 if isinstance(out_r, Refusal):
                     await self._reject(out_r, key, payload, station, now)
                     return False
-                await self.bus.publish(self.keys.measurement(out_r.vehicle, self.shards), payload)
+                meas = self._meas_keys.get(out_r.vehicle)
+                if meas is None:
+                    meas = self._remember(
+                        self._meas_keys,
+                        out_r.vehicle,
+                        self.keys.measurement(out_r.vehicle, self.shards),
+                    )
+                await self.bus.publish(meas, payload)
                 return True
             if "/field/occupancy/" in key:
-                sensor = parse_occupancy_report(key).sensor
+                sensor = self._source_of(key, parse_occupancy_report)
                 out_o = self.validator.check_occupancy(payload, now, sensor)
                 if isinstance(out_o, Refusal):
                     await self._reject(out_o, key, payload, sensor, now)
@@ -88,6 +97,21 @@ class GatewayService:
                 extra={"key": key, "error": str(exc)},
             )
             return False
+
+    def _source_of(self, key: str, parse: Callable[[str], Any]) -> str:
+        """The station or sensor a field key names (parsed once per key)."""
+        source = self._sources.get(key)
+        if source is None:
+            parsed = parse(key)
+            source = self._remember(self._sources, key, parsed[-1])
+        return source
+
+    @staticmethod
+    def _remember(cache: dict[str, str], key: str, value: str) -> str:
+        if len(cache) >= 100_000:  # bounded: a flood of new ids cannot grow it forever
+            cache.clear()
+        cache[key] = value
+        return value
 
     async def _reject(
         self, refusal: Refusal, key: str, payload: bytes, key_source: str, now: int

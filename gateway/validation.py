@@ -33,7 +33,6 @@ Pure: no I/O; the caller passes the gateway time ``now_ms``.
 from __future__ import annotations
 
 import hashlib
-import math
 from collections import Counter, OrderedDict
 from dataclasses import dataclass
 from enum import StrEnum
@@ -41,7 +40,7 @@ from typing import TypeVar
 
 import orjson
 
-from shared.contracts import ContractError, OccupancyReport, RssiReport, encode, validate
+from shared.contracts import ContractError, OccupancyReport, RssiReport, validate
 from shared.site import Site
 
 __all__ = ["FieldValidator", "GatewayLimits", "Reason", "Refusal", "SeqGuard"]
@@ -156,6 +155,7 @@ class FieldValidator:
         self.counters: Counter[str] = Counter()
         self._stations = SeqGuard(self.limits.seq_window, self.limits.max_sources)
         self._sensors = SeqGuard(self.limits.seq_window, self.limits.max_sources)
+        self._canonical = b""
 
     def check_rssi(
         self, payload: bytes, now_ms: int, station: str | None = None
@@ -176,21 +176,21 @@ class FieldValidator:
                     f"{len(report.readings)} readings > {lim.max_readings}",
                     report.station,
                 )
+            lo, hi, known = lim.rssi_min_dbm, lim.rssi_max_dbm, self.sensors
             for r in report.readings:
-                if not (
-                    math.isfinite(r.rssi_dbm) and lim.rssi_min_dbm <= r.rssi_dbm <= lim.rssi_max_dbm
-                ):
+                # a chained comparison is False for NaN and infinities too
+                if not lo <= r.rssi_dbm <= hi:
                     raise _RefusedError(
                         Reason.RSSI_OUT_OF_RANGE,
                         f"sensor {r.sensor}: {r.rssi_dbm} dBm",
                         report.station,
                     )
-                if r.sensor not in self.sensors:
+                if r.sensor not in known:
                     raise _RefusedError(
                         Reason.UNKNOWN_SENSOR, f"sensor {r.sensor!r}", report.station
                     )
             self._check_clock(report.ts_ms, now_ms, report.station)
-            self._check_seq(self._stations, report.station, report.seq, report)
+            self._check_seq(self._stations, report.station, report.seq)
         except _RefusedError as exc:
             return self._refuse("rssi", exc)
         self.counters["accepted_rssi"] += 1
@@ -213,7 +213,7 @@ class FieldValidator:
                     Reason.UNKNOWN_SENSOR, f"sensor {report.sensor!r}", report.sensor
                 )
             self._check_clock(report.ts_ms, now_ms, report.sensor)
-            self._check_seq(self._sensors, report.sensor, report.seq, report)
+            self._check_seq(self._sensors, report.sensor, report.seq)
         except _RefusedError as exc:
             return self._refuse("occupancy", exc)
         self.counters["accepted_occupancy"] += 1
@@ -222,6 +222,7 @@ class FieldValidator:
     # -- steps -----------------------------------------------------------------------------
 
     def _parse(self, payload: bytes, kind: type[M]) -> M:
+        """The validated message; its canonical form is kept for the duplicate check."""
         if len(payload) > self.limits.max_payload_bytes:
             raise _RefusedError(
                 Reason.OVERSIZED, f"{len(payload)} bytes > {self.limits.max_payload_bytes}"
@@ -231,13 +232,16 @@ class FieldValidator:
         except orjson.JSONDecodeError as exc:
             raise _RefusedError(Reason.MALFORMED_JSON, str(exc)) from exc
         try:
-            return validate(kind, raw)
+            model = validate(kind, raw)
         except ContractError as exc:
             source = None
             if isinstance(raw, dict):
                 s = raw.get("station", raw.get("sensor"))
                 source = s if isinstance(s, str) and len(s) <= 64 else None
             raise _RefusedError(Reason(exc.reason), exc.detail, source) from exc
+        # the same message re-sent is a duplicate whatever its JSON spacing or key order
+        self._canonical = orjson.dumps(raw, option=orjson.OPT_SORT_KEYS)
+        return model
 
     def _check_clock(self, ts_ms: int, now_ms: int, source: str) -> None:
         lim = self.limits
@@ -248,12 +252,8 @@ class FieldValidator:
                 source,
             )
 
-    def _check_seq(
-        self, guard: SeqGuard, source: str, seq: int, report: RssiReport | OccupancyReport
-    ) -> None:
-        # the digest of the canonical encoding: the same message re-sent is a duplicate
-        # whatever its JSON spacing
-        digest = hashlib.blake2b(encode(report), digest_size=8).digest()
+    def _check_seq(self, guard: SeqGuard, source: str, seq: int) -> None:
+        digest = hashlib.blake2b(self._canonical, digest_size=8).digest()
         reason = guard.check(source, seq, digest)
         if reason is not None:
             raise _RefusedError(reason, f"seq {seq} of {source}", source)
