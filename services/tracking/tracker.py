@@ -372,8 +372,10 @@ class Tracker:
                 if kind == "new":
                     continue
             if kind == "new" or (rec is not None and self.lifecycle.lost(rec)):
-                if not fx.ok[row] or (cfg.motion == "kf1d" and fx.road[row] < 0):
-                    self.counters["no_fix"] += int(fx.ok[row])
+                if not fx.ok[row]:
+                    continue  # (counted above) a track starts or restarts on a fix
+                if cfg.motion == "kf1d" and fx.road[row] < 0:
+                    self.counters["no_road_fix"] += 1  # a 1-D track needs a road under it
                     continue
                 new_rows.append(row)
             else:
@@ -499,7 +501,7 @@ class Tracker:
         dt: FloatArray,
     ) -> None:
         """Carry a 1-D track onto the road its fix is now on (at a junction)."""
-        for j, (r, rec) in enumerate(zip(rows, tracks, strict=True)):
+        for r, rec in zip(rows, tracks, strict=True):
             new_road = int(fx.road[r])
             if new_road < 0 or new_road == rec.road or not fx.ok[r]:
                 continue
@@ -514,7 +516,6 @@ class Tracker:
             self._kf1d.initiate(slot, np.array([[s_new, v_new]]), P_new)
             rec.road = new_road
             self.counters["road_changes"] += 1
-            del j
 
     # -- output --------------------------------------------------------------------------
 

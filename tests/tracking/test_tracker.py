@@ -121,7 +121,9 @@ def test_unknown_sensors_and_empty_reports_are_counted_not_fatal(
     )
     assert [e.vehicle for e in out] == ["car-1"]
     assert tr.counters["unknown_sensor_readings"] == 1
-    assert tr.counters["no_fix"] >= 2
+    # car-2 heard nothing (no fix); car-3 one sensor (no fix, or a fix with no road under it)
+    assert tr.counters["no_fix"] >= 1
+    assert tr.counters["no_fix"] + tr.counters["no_road_fix"] >= 2
 
 
 def test_two_reports_of_one_vehicle_in_a_batch_are_applied_in_time_order(
