@@ -301,7 +301,25 @@ def intersects(a: str, b: str) -> bool:
 # --- handles ------------------------------------------------------------------------------
 
 
-class Subscription(Generic[T]):
+class _Closing:
+    """``with handle:`` closes the handle on the way out."""
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+class Subscription(_Closing, Generic[T]):
     """An async iterator over a bounded queue that drops its oldest item when full.
 
     Implementations call ``deliver`` on the event loop's thread; consumers ``recv()`` or
@@ -395,19 +413,8 @@ class Subscription(Generic[T]):
             on_close, self._on_close = self._on_close, None
             on_close()
 
-    def __enter__(self) -> Self:
-        return self
 
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
-
-
-class _Declaration:
+class _Declaration(_Closing):
     """Something declared on a bus until ``close()``."""
 
     def __init__(self, key_expr: str, on_close: Callable[[], None]) -> None:
@@ -424,17 +431,6 @@ class _Declaration:
         if self._on_close is not None:
             on_close, self._on_close = self._on_close, None
             on_close()
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
 
 class Token(_Declaration):
