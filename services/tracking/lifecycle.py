@@ -59,6 +59,9 @@ class TrackRecord:
     updates: int = 0
     road: int = -1  # road index the along-road state refers to (1-D tracking)
     state_ms: int = -1  # the time the filter state refers to (>= last_ms after coasting)
+    # the clock the caller's ``now`` runs on minus the report clock, at the last update
+    # (0 offline; a live service passes its wall clock, and reports may be stamped behind it)
+    offset_ms: int = 0
 
     def __post_init__(self) -> None:
         self.state_ms = max(self.state_ms, self.last_ms)
@@ -126,7 +129,7 @@ class Lifecycle:
         coasting: list[TrackRecord] = []
         deleted: list[TrackRecord] = []
         for rec in list(self.tracks.values()):
-            quiet_s = (now_ms - rec.last_ms) / 1000.0
+            quiet_s = (now_ms - rec.offset_ms - rec.last_ms) / 1000.0
             if quiet_s >= p.delete_after_s:
                 deleted.append(self.tracks.pop(rec.vehicle))
                 self.counters["deleted"] += 1

@@ -75,7 +75,7 @@ class TrackingService:
                 self.counters[f"bad_measurement_{exc.reason}"] += 1
         if not reports:
             return 0
-        estimates = self.tracker.step(reports)
+        estimates = self.tracker.step(reports, self.clock_ms())
         for est in estimates:
             await self.bus.publish(self.keys.track(est.vehicle), encode(est))
         self.counters["measurements"] += len(reports)

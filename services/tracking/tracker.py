@@ -327,8 +327,13 @@ class Tracker:
 
     # -- tracking ------------------------------------------------------------------------
 
-    def step(self, reports: Sequence[RssiReport]) -> list[TrackEstimate]:
-        """Apply a batch of reports; one estimate per processed report, in batch order."""
+    def step(self, reports: Sequence[RssiReport], now_ms: int | None = None) -> list[TrackEstimate]:
+        """Apply a batch of reports; one estimate per processed report, in batch order.
+
+        ``now_ms`` is the caller's clock when the batch arrived (a live service's wall
+        clock): ``tick`` and ``coast`` then measure silence and predict on that clock, so
+        a report stamped behind it is not taken for silence. Offline, leave it None.
+        """
         if self._calibrator is not None:
             self._calibrate(reports)
         out: list[TrackEstimate | None] = [None] * len(reports)
@@ -347,6 +352,12 @@ class Tracker:
             ):
                 out[i] = est
             pending = rest
+        if now_ms is not None:
+            tracks = self.lifecycle.tracks
+            for rep in reports:
+                rec = tracks.get(rep.vehicle)
+                if rec is not None:
+                    rec.offset_ms = now_ms - rec.last_ms
         return [e for e in out if e is not None]
 
     def _round(self, reports: Sequence[RssiReport]) -> list[TrackEstimate | None]:
@@ -595,26 +606,31 @@ class Tracker:
         return out
 
     def coast(self, now_ms: int) -> list[TrackEstimate]:
-        """Predict every coasting track to ``now_ms`` (no measurement) and report it."""
+        """Predict every coasting track to ``now_ms`` (no measurement) and report it.
+
+        Each prediction is stamped in its track's report clock (``now_ms`` less the
+        offset seen at its last update: see ``step``).
+        """
         if self.config.motion == "raw":
             return []
         recs = [
             r
             for r in self.lifecycle.tracks.values()
-            if r.status == "coasting" and r.slot >= 0 and now_ms > r.state_ms
+            if r.status == "coasting" and r.slot >= 0 and now_ms - r.offset_ms > r.state_ms
         ]
         if not recs:
             return []
         slots = np.array([r.slot for r in recs])
-        dt = np.array([(now_ms - r.state_ms) / 1000.0 for r in recs])
+        targets = [now_ms - r.offset_ms for r in recs]
+        dt = np.array([(t - r.state_ms) / 1000.0 for t, r in zip(targets, recs, strict=True)])
         if self.config.motion == "kf1d":
             self._kf1d.predict(slots, dt)
         else:
             self._imm.predict(slots, dt)
             self._imm.skip(slots)
-        for r in recs:
-            r.state_ms = now_ms
-        return self._estimates([(r.vehicle, now_ms) for r in recs], recs)
+        for t, r in zip(targets, recs, strict=True):
+            r.state_ms = t
+        return self._estimates([(r.vehicle, t) for t, r in zip(targets, recs, strict=True)], recs)
 
     def tick(self, now_ms: int) -> tuple[list[str], list[str]]:
         """Mark silent tracks coasting and delete long-silent ones; returns their vehicle ids."""

@@ -196,3 +196,26 @@ def test_coasting_tracks_are_predicted_forward_then_resume(
     assert np.trace(np.array(ahead[0].cov_xy_m2)) > np.trace(np.array(last.cov_xy_m2))
     back = tr.step([_report("car-1", 99, t0 + 16_000, _readings(site, drives, 0, 16))])
     assert len(back) == 1 and back[0].status != "coasting"
+
+
+def test_reports_stamped_behind_the_live_clock_are_not_taken_for_silence(
+    site: Site, drives: FieldData
+) -> None:
+    """A live service ticks on its wall clock; the reports it gets may be stamped 25 s behind."""
+    t0 = 1_765_533_600_000
+    lag = 25_000
+    ticked = Tracker(site, TrackerConfig(self_calibrate=False))
+    plain = Tracker(site, TrackerConfig(self_calibrate=False))
+    for k in range(12):
+        rep = _report("car-1", k, t0 + 1000 * k, _readings(site, drives, 0, k))
+        a = ticked.step([rep], now_ms=t0 + 1000 * k + lag + 40)
+        b = plain.step([rep])
+        coasting, deleted = ticked.tick(t0 + 1000 * k + lag + 500)
+        assert coasting == [] and deleted == [] and ticked.coast(t0 + 1000 * k + lag + 500) == []
+        assert (a[0].x_m, a[0].y_m) == (b[0].x_m, b[0].y_m)
+    # silence is measured on the live clock: 4 s after the last arrival it is coasting, and
+    # the prediction is stamped in the report clock
+    coasting, _ = ticked.tick(t0 + 11_000 + lag + 40 + 4_000)
+    assert coasting == ["car-1"]
+    ahead = ticked.coast(t0 + 11_000 + lag + 40 + 4_000)
+    assert len(ahead) == 1 and ahead[0].ts_ms == t0 + 15_000
