@@ -8,18 +8,23 @@ For every message under ``parkwise/<site>/field/**``:
 - a refused message is published as a ``Reject`` on ``.../reject/<kind>/<reason>`` and
   counted by reason. Nothing a field device sends can stop the loop: every message is
   handled on its own and an unexpected error is logged, counted and survived.
+
+It answers ``.../query/state/rejects`` with its counts since start (accepted, refused by
+kind and reason) and the most recent refusals.
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from typing import Any
 
+import orjson
+
 from gateway.validation import FieldValidator, GatewayLimits, Refusal
-from services.bus import Bus
+from services.bus import Bus, Query
 from shared.contracts import Reject, encode
 from shared.keys import KeySpaceError, SiteKeys, parse_occupancy_report, parse_rssi_report
 from shared.site import Site
@@ -60,6 +65,9 @@ class GatewayService:
         self._sources: dict[str, str] = {}
         self._meas_keys: dict[str, str] = {}
         self._subscription: Any = None
+        self.started_ms = clock_ms()
+        self.recent: deque[Reject] = deque(maxlen=100)
+        self.refused: Counter[tuple[str, str]] = Counter()
 
     async def handle(self, key: str, payload: bytes) -> bool:
         """Handle one field message; whether it was accepted."""
@@ -125,7 +133,29 @@ class GatewayService:
             size_bytes=len(payload),
             gateway_ms=now,
         )
+        self.recent.append(reject)
+        self.refused[(reject.kind, reject.reason)] += 1
         await self.bus.publish(self.keys.reject(reject.kind, reject.reason), encode(reject))
+
+    async def on_rejects(self, query: Query) -> bytes:
+        """The counts since start and the newest refusals, newest first."""
+        by_reason = [
+            {"kind": kind, "reason": reason, "count": n}
+            for (kind, reason), n in sorted(self.refused.items())
+        ]
+        return orjson.dumps(
+            [
+                {
+                    "since_ms": self.started_ms,
+                    "ts_ms": self.clock_ms(),
+                    "accepted_rssi": self.counters["accepted_rssi"],
+                    "accepted_occupancy": self.counters["accepted_occupancy"],
+                    "refused": sum(self.refused.values()),
+                    "by_reason": by_reason,
+                    "recent": [r.model_dump(mode="json") for r in reversed(self.recent)],
+                }
+            ]
+        )
 
     async def run(self) -> None:
         """Consume the site's field reports until the subscription ends."""
@@ -138,9 +168,12 @@ class GatewayService:
 
     async def _serve(self) -> None:
         # a deep queue absorbs bursts of field traffic; what overflows it is counted
-        with self.bus.subscribe(
-            self.keys.field_reports(), local=False, queue_size=self.queue_size
-        ) as samples:
+        with (
+            self.bus.declare_queryable(self.keys.state_queryable("rejects"), self.on_rejects),
+            self.bus.subscribe(
+                self.keys.field_reports(), local=False, queue_size=self.queue_size
+            ) as samples,
+        ):
             self._subscription = samples
             async for sample in samples:
                 now = self.clock_ms()

@@ -24,6 +24,7 @@ from pydantic import (
 )
 
 __all__ = [
+    "CONFIDENCE_CHI2_95",
     "SCHEMA_VERSION",
     "ContractError",
     "GroundTruth",
@@ -37,6 +38,7 @@ __all__ = [
     "TrackEstimate",
     "TrackStatus",
     "ZoneState",
+    "confidence_radius_m",
     "decode",
     "encode",
     "validate",
@@ -323,3 +325,19 @@ def validate(kind: type[M], raw: object) -> M:
         first = exc.errors()[0]
         where = ".".join(str(p) for p in first["loc"]) or "<root>"
         raise ContractError("schema", f"{where}: {first['msg']}") from exc
+
+
+CONFIDENCE_CHI2_95 = 5.991464547107979  # chi-square quantile, 2 degrees of freedom, p = 0.95
+
+
+def confidence_radius_m(
+    cov_xy_m2: tuple[tuple[float, float], tuple[float, float]], chi2: float = CONFIDENCE_CHI2_95
+) -> float:
+    """Radius of the circle that holds the 95 % error ellipse of a position covariance.
+
+    The ellipse's semi-major axis: sqrt(chi2 x the largest eigenvalue of the 2x2 matrix).
+    """
+    (a, b), (_, d) = cov_xy_m2
+    half_tr = 0.5 * (a + d)
+    lam = half_tr + math.sqrt(max(0.25 * (a - d) ** 2 + b * b, 0.0))
+    return math.sqrt(max(chi2 * lam, 0.0))

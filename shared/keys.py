@@ -14,6 +14,7 @@ Every key lives under ``parkwise/<site>/``::
     alive/<service>/<instance>        liveliness token of one service instance
     query/state/<topic>[/<item>]      queryable: current state (e.g. zone/Z1, spot/*)
     query/guidance                    queryable: guidance (parameters in the selector)
+    query/operator                    queryable: operator actions (close / reopen a spot)
 
 Concrete keys are built by ``SiteKeys`` methods named after the thing; subscription
 expressions by the plural methods (``tracks()``, ``shard_measurements(k)``, ...). Parsers
@@ -256,6 +257,10 @@ class SiteKeys:
     def guidance(self) -> str:
         """The guidance queryable (and the key a guidance query is sent to)."""
         return self._key("query", "guidance")
+
+    def operator(self) -> str:
+        """The operator-action queryable (close and reopen a spot), owned by parking."""
+        return self._key("query", "operator")
 
 
 # --- selectors ------------------------------------------------------------------------

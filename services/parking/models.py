@@ -1,6 +1,7 @@
 """The parking service's tables (SQLAlchemy 2, typed): the one place they are defined.
 
-site -< zone -< spot -- sensor; site -< panel; spot -< occupancy_event (history); spot -- hold.
+site -< zone -< spot -- sensor; site -< panel; spot -< occupancy_event (history); spot -- hold;
+audit (operator actions); track_point (sampled vehicle positions, kept for a retention time).
 Times are UTC epoch milliseconds (``*_ms``), as on the wire. The schema is created by the
 Alembic migrations in ``services/parking/migrations``, never by ``create_all`` in production.
 """
@@ -24,6 +25,7 @@ from sqlalchemy import (
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 __all__ = [
+    "AuditRow",
     "Base",
     "HoldRow",
     "OccupancyEventRow",
@@ -31,6 +33,7 @@ __all__ = [
     "SensorRow",
     "SiteRow",
     "SpotRow",
+    "TrackPointRow",
     "ZoneRow",
 ]
 
@@ -135,3 +138,42 @@ class HoldRow(Base):
     spot_id: Mapped[str] = mapped_column(ID, primary_key=True)
     vehicle: Mapped[str] = mapped_column(ID, index=True)
     expires_ms: Mapped[int] = mapped_column(BigInteger)
+
+
+class AuditRow(Base):
+    """One operator action (close or reopen a spot): who, when, what, why, and the outcome."""
+
+    __tablename__ = "audit"
+    __table_args__ = (Index("ix_audit_site_time", "site_id", "ts_ms"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    site_id: Mapped[str] = mapped_column(ID)
+    ts_ms: Mapped[int] = mapped_column(BigInteger)
+    actor: Mapped[str] = mapped_column(String(128))
+    action: Mapped[str] = mapped_column(String(32))
+    target: Mapped[str] = mapped_column(ID)
+    reason: Mapped[str] = mapped_column(String(500))
+    result: Mapped[str] = mapped_column(String(32))
+
+
+class TrackPointRow(Base):
+    """A vehicle's estimated position at one time (sampled from its track estimates)."""
+
+    __tablename__ = "track_point"
+    __table_args__ = (
+        UniqueConstraint("site_id", "vehicle", "ts_ms", name="uq_track_point"),
+        Index("ix_track_point_vehicle_time", "site_id", "vehicle", "ts_ms"),
+        Index("ix_track_point_time", "site_id", "ts_ms"),
+    )
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    site_id: Mapped[str] = mapped_column(ID)
+    vehicle: Mapped[str] = mapped_column(ID)
+    ts_ms: Mapped[int] = mapped_column(BigInteger)
+    lat: Mapped[float] = mapped_column(Float)
+    lon: Mapped[float] = mapped_column(Float)
+    x_m: Mapped[float] = mapped_column(Float)
+    y_m: Mapped[float] = mapped_column(Float)
+    speed_mps: Mapped[float] = mapped_column(Float)
+    heading_deg: Mapped[float] = mapped_column(Float)
+    radius_m: Mapped[float] = mapped_column(Float)
+    status: Mapped[str] = mapped_column(String(16))
+    road: Mapped[str | None] = mapped_column(ID, nullable=True)

@@ -8,12 +8,17 @@ counts and the guidance engine, then published: ``SpotState`` on ``.../spot/<spo
 panels that show a changed zone. Once a second, silent sensors turn their spots unknown
 and expired holds end.
 
-It keeps the latest track estimate of every vehicle, and answers on the bus:
+It keeps the latest track estimate of every vehicle and a sampled history of each (one
+point per ``history_interval_ms``, kept ``history_retention_ms``), and answers on the bus:
 
 - ``.../query/guidance?vehicle=V`` (or ``x=..;y=..;heading=..``): a ``GuidanceAnswer`` for the
   best free spot by driving distance, placing a hold; ``release=1`` ends the vehicle's hold;
-- ``.../query/state/zones``, ``.../query/state/spots``, ``.../query/state/panels``: the
-  current state as a JSON list of the same contracts.
+- ``.../query/operator?action=close|reopen;spot=S;actor=A;reason=R``: an operator action,
+  recorded in the audit trail whatever its outcome;
+- ``.../query/state/<topic>[/<item>]``, the current state as JSON: ``zones``, ``spots``,
+  ``panels`` (lists of the state contracts), ``sensors`` (health), ``vehicles`` (latest
+  estimates), ``history?vehicle=V;since_ms=..;until_ms=..``, ``audit?since_ms=..;limit=..``
+  and ``site`` (the site-wide counts). An item narrows a list to one entry.
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ import contextlib
 import logging
 import time
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import orjson
 from sqlalchemy import Engine
@@ -32,7 +37,18 @@ from sqlalchemy.orm import Session
 from services.bus import Bus, Query, QueryRefused, Sample
 from services.parking.guidance import GuidanceEngine, PanelBoard
 from services.parking.occupancy import OccupancyBook, SpotChange
-from services.parking.store import SpotEvent, apply_events, load_site
+from services.parking.store import (
+    AuditRecord,
+    SpotEvent,
+    TrackPoint,
+    apply_events,
+    audit_records,
+    load_site,
+    prune_track_points,
+    record_audit,
+    track_history,
+    write_track_points,
+)
 from services.parking.zones import ZoneCounter
 from shared.contracts import (
     ContractError,
@@ -42,13 +58,16 @@ from shared.contracts import (
     SpotState,
     TrackEstimate,
     ZoneState,
+    confidence_radius_m,
     decode,
     encode,
 )
-from shared.keys import SiteKeys
+from shared.keys import KeySpaceError, SiteKeys, check_chunk, parse_state_query
 from shared.site import Site
 
-__all__ = ["ParkingService"]
+__all__ = ["STATE_TOPICS", "ParkingService"]
+
+STATE_TOPICS = ("zones", "spots", "panels", "sensors", "vehicles", "history", "audit", "site")
 
 log = logging.getLogger("parkwise.parking")
 
@@ -67,6 +86,10 @@ class ParkingService:
         engine: Engine,
         *,
         clock_ms: Callable[[], int] = _wall_ms,
+        history_interval_ms: int = 2_000,
+        history_retention_ms: int = 24 * 3_600_000,
+        low_battery_v: float = 2.7,
+        vehicle_max_age_ms: int = 120_000,
     ) -> None:
         self.site = site
         self.bus = bus
@@ -78,6 +101,14 @@ class ParkingService:
         self.guidance = GuidanceEngine.from_site(site, states=self.book.states())
         self.panels = PanelBoard.from_site(site)
         self.vehicles: dict[str, TrackEstimate] = {}
+        self.history_interval_ms = history_interval_ms
+        self.history_retention_ms = history_retention_ms
+        self.low_battery_v = low_battery_v
+        self.vehicle_max_age_ms = vehicle_max_age_ms
+        self._sampled_ms: dict[str, int] = {}
+        self._history: list[TrackPoint] = []
+        self._pruned_ms = 0
+        self.spot_ms: dict[str, int] = {}
         self.counters: Counter[str] = Counter()
         with Session(engine) as s, s.begin():
             load_site(s, site, clock_ms())
@@ -108,6 +139,7 @@ class ParkingService:
         touched = self.zones.apply_many(changes)
         now = self.clock_ms()
         for c in changes:
+            self.spot_ms[c.spot] = c.ts_ms
             state = SpotState.model_validate(
                 {
                     "spot": c.spot,
@@ -159,6 +191,24 @@ class ParkingService:
         now = self.clock_ms()
         await self._commit(self.book.expire(now))
         self.guidance.expire(now)
+        self.flush_history(now)
+        stale = [v for v, e in self.vehicles.items() if now - e.ts_ms > self.vehicle_max_age_ms]
+        for v in stale:
+            del self.vehicles[v]
+
+    def flush_history(self, now_ms: int) -> None:
+        """Write the sampled track points; once an hour, drop those past the retention."""
+        points, self._history = self._history, []
+        prune = now_ms - self._pruned_ms >= 3_600_000
+        if not points and not prune:
+            return
+        with Session(self.db) as s, s.begin():
+            if points:
+                self.counters["history_points"] += write_track_points(s, self.site.id, points)
+            if prune:
+                self._pruned_ms = now_ms
+                cut = now_ms - self.history_retention_ms
+                self.counters["history_pruned"] += prune_track_points(s, self.site.id, cut)
 
     # -- guidance ----------------------------------------------------------------------------
 
@@ -168,7 +218,28 @@ class ParkingService:
         except ContractError:
             self.counters["bad_track"] += 1
             return
+        old = self.vehicles.get(est.vehicle)
+        if old is not None and est.ts_ms < old.ts_ms:
+            return
         self.vehicles[est.vehicle] = est
+        last = self._sampled_ms.get(est.vehicle)
+        if last is None or est.ts_ms - last >= self.history_interval_ms or est.ts_ms < last:
+            self._sampled_ms[est.vehicle] = est.ts_ms
+            self._history.append(
+                TrackPoint(
+                    vehicle=est.vehicle,
+                    ts_ms=est.ts_ms,
+                    lat=est.lat,
+                    lon=est.lon,
+                    x_m=est.x_m,
+                    y_m=est.y_m,
+                    speed_mps=est.speed_mps,
+                    heading_deg=est.heading_deg,
+                    radius_m=confidence_radius_m(est.cov_xy_m2),
+                    status=est.status,
+                    road=est.road,
+                )
+            )
 
     async def on_guidance(self, query: Query) -> bytes:
         p = query.params
@@ -210,21 +281,146 @@ class ParkingService:
         self.counters["guidance_answers"] += 1
         return encode(answer)
 
+    # -- operator actions --------------------------------------------------------------
+
+    async def on_operator(self, query: Query) -> bytes:
+        """Close or reopen a spot for an operator; every attempt goes to the audit trail."""
+        p = query.params
+        action, spot = p.get("action"), p.get("spot", "")
+        actor, reason = p.get("actor", ""), p.get("reason", "")[:500]
+        if action not in ("close", "reopen"):
+            raise QueryRefused(b'{"error": "action must be close or reopen"}')
+        if not actor:
+            raise QueryRefused(b'{"error": "actor is required"}')
+        now = self.clock_ms()
+        if spot not in self.book.spot_zones():
+            result = "unknown_spot"
+            changes: list[SpotChange] = []
+        else:
+            changes = (
+                self.book.close(spot, now) if action == "close" else self.book.reopen(spot, now)
+            )
+            result = "changed" if changes else "unchanged"
+        with Session(self.db) as s, s.begin():
+            record_audit(s, self.site.id, AuditRecord(now, actor, action, spot, reason, result))
+        self.counters[f"operator_{action}_{result}"] += 1
+        if result == "unknown_spot":
+            raise QueryRefused(b'{"error": "unknown spot"}')
+        await self._commit(changes)
+        return orjson.dumps(
+            {
+                "spot": spot,
+                "status": str(self.book.state(spot)),
+                "result": result,
+                "ts_ms": now,
+                "actor": actor,
+                "action": action,
+                "reason": reason,
+            }
+        )
+
+    # -- current state ------------------------------------------------------------------
+
+    def spot_item(self, spot: str, status: str) -> dict[str, object]:
+        ts = self.spot_ms.get(spot)
+        return {"spot": spot, "zone": self.book.zone_of(spot), "status": status, "ts_ms": ts}
+
+    def sensor_item(self, sensor: str, now_ms: int) -> dict[str, object]:
+        h = self.book.health(sensor, now_ms)
+        low = h.battery_v is not None and h.battery_v < self.low_battery_v
+        return {
+            "sensor": h.sensor,
+            "spot": h.spot,
+            "last_seq": h.last_seq,
+            "last_seen_ms": h.last_ts_ms,
+            "battery_v": h.battery_v,
+            "low_battery": low,
+            "silent": h.silent,
+            "reports": h.reports,
+            "duplicates": h.duplicates,
+            "stale": h.stale,
+            "missed": h.missed,
+            "restarts": h.restarts,
+        }
+
+    def _int_param(self, params: Mapping[str, str], name: str, default: int) -> int:
+        text = params.get(name)
+        if text is None:
+            return default
+        try:
+            return int(text)
+        except ValueError as exc:
+            raise QueryRefused(orjson.dumps({"error": f"{name} must be an integer"})) from exc
+
     async def on_state(self, query: Query) -> bytes:
         now = self.clock_ms()
-        topic = query.key.rsplit("/", 1)[-1]
+        try:
+            _, topic, item = parse_state_query(query.key)
+        except KeySpaceError as exc:
+            raise QueryRefused(b'{"error": "not a state query key"}') from exc
+        items: list[object]
         if topic == "zones":
-            items: list[object] = [
-                self.zone_state(z, now).model_dump(mode="json") for z in self.zones.zone_ids
-            ]
+            ids = self.zones.zone_ids if item is None else (item,)
+            if item is not None and item not in self.zones.zone_ids:
+                raise QueryRefused(b'{"error": "unknown zone"}')
+            items = [self.zone_state(z, now).model_dump(mode="json") for z in ids]
         elif topic == "panels":
-            items = [
-                self.panel_state(p, now).model_dump(mode="json") for p in self.panels.panel_ids
-            ]
+            if item is not None and item not in self.panels.panel_ids:
+                raise QueryRefused(b'{"error": "unknown panel"}')
+            ids = self.panels.panel_ids if item is None else (item,)
+            items = [self.panel_state(p, now).model_dump(mode="json") for p in ids]
         elif topic == "spots":
+            states = self.book.states()
+            if item is not None and item not in states:
+                raise QueryRefused(b'{"error": "unknown spot"}')
+            pairs = states.items() if item is None else [(item, states[item])]
+            items = [self.spot_item(s, str(st)) for s, st in pairs]
+        elif topic == "sensors":
+            if item is not None and item not in self.site.sensor_index:
+                raise QueryRefused(b'{"error": "unknown sensor"}')
+            ids = tuple(x.id for x in self.site.sensors) if item is None else (item,)
+            items = [self.sensor_item(x, now) for x in ids]
+        elif topic == "vehicles":
+            ests = list(self.vehicles.values()) if item is None else [self.vehicles.get(item)]
+            items = [e.model_dump(mode="json") for e in ests if e is not None]
+        elif topic == "history":
+            vehicle = query.params.get("vehicle", item or "")
+            try:
+                check_chunk(vehicle, "vehicle")
+            except KeySpaceError as exc:
+                raise QueryRefused(b'{"error": "vehicle is required"}') from exc
+            until = self._int_param(query.params, "until_ms", now)
+            since = self._int_param(query.params, "since_ms", until - 3_600_000)
+            limit = max(1, min(self._int_param(query.params, "limit", 10_000), 100_000))
+            self.flush_history(now)
+            with Session(self.db) as s:
+                points = track_history(s, self.site.id, vehicle, since, until, limit)
+            items = [p.__dict__ for p in points]
+        elif topic == "audit":
+            since = self._int_param(query.params, "since_ms", 0)
+            limit = max(1, min(self._int_param(query.params, "limit", 500), 10_000))
+            with Session(self.db) as s:
+                items = [
+                    r.__dict__ for r in audit_records(s, self.site.id, since_ms=since, limit=limit)
+                ]
+        elif topic == "site":
+            c = self.zones.site(now)
             items = [
-                {"spot": s, "zone": self.book.zone_of(s), "status": str(st)}
-                for s, st in self.book.states().items()
+                {
+                    "site": self.site.id,
+                    "name": self.site.name,
+                    "total": c.total,
+                    "free": c.free,
+                    "occupied": c.occupied,
+                    "unknown": c.unknown,
+                    "closed": c.closed,
+                    "occupancy": c.occupancy,
+                    "status": str(c.status),
+                    "trend": str(c.trend),
+                    "ts_ms": now,
+                    "vehicles": len(self.vehicles),
+                    "holds": len(self.guidance.holds()),
+                }
             ]
         else:
             raise QueryRefused(b'{"error": "unknown state topic"}')
@@ -238,7 +434,11 @@ class ParkingService:
         tracks = self.bus.subscribe(self.keys.tracks(), queue_size=65536)
         qs = [
             self.bus.declare_queryable(self.keys.guidance(), self.on_guidance),
-            self.bus.declare_queryable(self.keys.state_queryable(), self.on_state),
+            self.bus.declare_queryable(self.keys.operator(), self.on_operator),
+            *(
+                self.bus.declare_queryable(self.keys.state_queryable(topic), self.on_state)
+                for topic in STATE_TOPICS
+            ),
         ]
         token = self.bus.declare_token(self.keys.alive("parking", "0"))
 

@@ -16,22 +16,38 @@ from typing import Any
 
 from alembic import command
 from alembic.config import Config
-from sqlalchemy import Engine, create_engine, event, select
+from sqlalchemy import Engine, create_engine, delete, event, select
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
 
 from services.parking.models import (
+    AuditRow,
     OccupancyEventRow,
     PanelRow,
     SensorRow,
     SiteRow,
     SpotRow,
+    TrackPointRow,
     ZoneRow,
 )
 from shared.site import Site
 
-__all__ = ["SpotEvent", "apply_events", "load_site", "make_engine", "migrate", "spot_states"]
+__all__ = [
+    "AuditRecord",
+    "SpotEvent",
+    "TrackPoint",
+    "apply_events",
+    "audit_records",
+    "load_site",
+    "make_engine",
+    "migrate",
+    "prune_track_points",
+    "record_audit",
+    "spot_states",
+    "track_history",
+    "write_track_points",
+]
 
 MIGRATIONS = Path(__file__).parent / "migrations"
 
@@ -231,3 +247,119 @@ def spot_states(session: Session, site_id: str) -> dict[str, tuple[str, int]]:
         r.id: (r.status, r.status_ms)
         for r in session.scalars(select(SpotRow).where(SpotRow.site_id == site_id))
     }
+
+
+@dataclass(frozen=True)
+class AuditRecord:
+    """One operator action as recorded."""
+
+    ts_ms: int
+    actor: str
+    action: str
+    target: str
+    reason: str
+    result: str
+
+
+def record_audit(session: Session, site_id: str, record: AuditRecord) -> None:
+    """Append an operator action to the audit trail."""
+    session.add(
+        AuditRow(
+            site_id=site_id,
+            ts_ms=record.ts_ms,
+            actor=record.actor,
+            action=record.action,
+            target=record.target,
+            reason=record.reason,
+            result=record.result,
+        )
+    )
+
+
+def audit_records(
+    session: Session, site_id: str, *, since_ms: int = 0, limit: int = 500
+) -> list[AuditRecord]:
+    """The newest operator actions since ``since_ms``, newest first."""
+    rows = session.scalars(
+        select(AuditRow)
+        .where(AuditRow.site_id == site_id, AuditRow.ts_ms >= since_ms)
+        .order_by(AuditRow.ts_ms.desc(), AuditRow.id.desc())
+        .limit(limit)
+    )
+    return [AuditRecord(r.ts_ms, r.actor, r.action, r.target, r.reason, r.result) for r in rows]
+
+
+@dataclass(frozen=True)
+class TrackPoint:
+    """A vehicle's estimated position at one time, as kept in the history."""
+
+    vehicle: str
+    ts_ms: int
+    lat: float
+    lon: float
+    x_m: float
+    y_m: float
+    speed_mps: float
+    heading_deg: float
+    radius_m: float
+    status: str
+    road: str | None
+
+
+def write_track_points(session: Session, site_id: str, points: Sequence[TrackPoint]) -> int:
+    """Insert history points (a point already there is skipped); rows written."""
+    return _upsert(
+        session,
+        TrackPointRow,
+        [{"site_id": site_id, **p.__dict__} for p in points],
+        ["site_id", "vehicle", "ts_ms"],
+        [],
+    )
+
+
+def track_history(
+    session: Session,
+    site_id: str,
+    vehicle: str,
+    since_ms: int,
+    until_ms: int,
+    limit: int = 10_000,
+) -> list[TrackPoint]:
+    """A vehicle's points in ``[since_ms, until_ms]``, oldest first (at most ``limit``)."""
+    rows = session.scalars(
+        select(TrackPointRow)
+        .where(
+            TrackPointRow.site_id == site_id,
+            TrackPointRow.vehicle == vehicle,
+            TrackPointRow.ts_ms >= since_ms,
+            TrackPointRow.ts_ms <= until_ms,
+        )
+        .order_by(TrackPointRow.ts_ms)
+        .limit(limit)
+    )
+    return [
+        TrackPoint(
+            r.vehicle,
+            r.ts_ms,
+            r.lat,
+            r.lon,
+            r.x_m,
+            r.y_m,
+            r.speed_mps,
+            r.heading_deg,
+            r.radius_m,
+            r.status,
+            r.road,
+        )
+        for r in rows
+    ]
+
+
+def prune_track_points(session: Session, site_id: str, before_ms: int) -> int:
+    """Delete history points older than ``before_ms``; rows deleted."""
+    result = session.execute(
+        delete(TrackPointRow).where(
+            TrackPointRow.site_id == site_id, TrackPointRow.ts_ms < before_ms
+        )
+    )
+    return int(getattr(result, "rowcount", 0) or 0)

@@ -39,6 +39,7 @@ def test_layout_is_the_documented_one() -> None:
     assert k.state("zone", "Z1") == "parkwise/uab-campus/query/state/zone/Z1"
     assert k.state_queryable() == "parkwise/uab-campus/query/state/**"
     assert k.guidance() == "parkwise/uab-campus/query/guidance"
+    assert k.operator() == "parkwise/uab-campus/query/operator"
 
 
 def _all_keys(k: SiteKeys, a: str, b: str, shard: int) -> list[str]:
@@ -56,6 +57,7 @@ def _all_keys(k: SiteKeys, a: str, b: str, shard: int) -> list[str]:
         k.state(a),
         k.state(a, b),
         k.guidance(),
+        k.operator(),
     ]
 
 

@@ -60,7 +60,17 @@ def test_routes_accepted_reports_and_publishes_refusals(site: Site) -> None:
             await field.publish(key, payload)
         got = [await asyncio.wait_for(meas.recv(), 2) for _ in good]
         refused = [decode(Reject, (await asyncio.wait_for(rejects.recv(), 2)).payload) for _ in bad]
+        (summary,) = orjson.loads((await watcher.query(keys.state("rejects")))[0].unwrap())
         task.cancel()
+        assert summary["accepted_rssi"] == 12 and summary["refused"] == 5
+        assert {(r["kind"], r["reason"]): r["count"] for r in summary["by_reason"]} == {
+            ("rssi", "duplicate"): 1,
+            ("rssi", "malformed_json"): 1,
+            ("rssi", "unknown_sensor"): 1,
+            ("rssi", "source_mismatch"): 1,
+            ("occupancy", "schema"): 1,
+        }
+        assert [r["reason"] for r in summary["recent"]][0] == "schema"  # newest first
         for sample in got:
             report = decode(RssiReport, sample.payload)
             _, shard, vehicle = parse_meas(sample.key)

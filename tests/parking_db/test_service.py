@@ -6,6 +6,7 @@ import asyncio
 from pathlib import Path
 
 import orjson
+import pytest
 from sqlalchemy import Engine, func, select
 from sqlalchemy.orm import Session
 
@@ -89,3 +90,106 @@ def test_occupancy_in_states_out_and_guidance_with_holds(engine: Engine) -> None
     asyncio.run(scenario())
     with Session(engine) as s:
         assert s.scalar(select(func.count()).select_from(OccupancyEventRow)) == 20
+
+
+def _est(vehicle: str, ts: int, x: float) -> bytes:
+    return orjson.dumps(
+        {
+            "v": 1,
+            "vehicle": vehicle,
+            "ts_ms": ts,
+            "lat": 41.5,
+            "lon": 2.11,
+            "x_m": x,
+            "y_m": x,
+            "vx_mps": 2.0,
+            "vy_mps": 2.0,
+            "cov_xy_m2": [[4.0, 0.0], [0.0, 1.0]],
+            "model_probs": {"cv": 0.9, "ct": 0.1},
+            "status": "confirmed",
+            "road": "R1",
+            "along_m": x * 1.41,
+            "speed_mps": 2.83,
+            "heading_deg": 45.0,
+            "fix_method": "ml",
+        }
+    )
+
+
+def test_operator_actions_state_topics_and_history(engine: Engine) -> None:
+    now = [NOW]
+
+    async def scenario() -> None:
+        net = MemoryNetwork()
+        gw, svc_bus, client = MemoryBus(net), MemoryBus(net), MemoryBus(net)
+        keys = SiteKeys(SITE.id)
+        svc = ParkingService(
+            SITE, svc_bus, engine, clock_ms=lambda: now[0], history_interval_ms=2_000
+        )
+        spots = client.subscribe(keys.spots())
+        task = asyncio.create_task(svc.run())
+        await asyncio.sleep(0)
+
+        async def state(topic: str, item: str | None = None, **params: str | int) -> list:
+            replies = await client.query(selector(keys.state(topic, item), params))
+            return orjson.loads(replies[0].unwrap())
+
+        await gw.publish(keys.occupancy_change("S01"), _occ("S01", 1, False))
+        await asyncio.wait_for(spots.recv(), 2)
+        # an operator closes A01: the spot turns closed, is published, and the act audited
+        q = selector(
+            keys.operator(),
+            {"action": "close", "spot": "A01", "actor": "alice", "reason": "roadworks"},
+        )
+        closed = orjson.loads((await client.query(q))[0].unwrap())
+        assert closed["status"] == "closed" and closed["result"] == "changed"
+        assert decode(SpotState, (await asyncio.wait_for(spots.recv(), 2)).payload).status == (
+            "closed"
+        )
+        again = orjson.loads((await client.query(q))[0].unwrap())
+        assert again["result"] == "unchanged"
+        bad = await client.query(
+            selector(keys.operator(), {"action": "close", "spot": "NOPE", "actor": "alice"})
+        )
+        assert bad[0].error
+        now[0] += 1000
+        reopened = orjson.loads(
+            (
+                await client.query(
+                    selector(keys.operator(), {"action": "reopen", "spot": "A01", "actor": "bob"})
+                )
+            )[0].unwrap()
+        )
+        assert reopened["status"] == "free"  # its sensor said free
+        audit = await state("audit")
+        assert [(a["actor"], a["action"], a["target"], a["result"]) for a in audit] == [
+            ("bob", "reopen", "A01", "changed"),
+            ("alice", "close", "NOPE", "unknown_spot"),
+            ("alice", "close", "A01", "unchanged"),
+            ("alice", "close", "A01", "changed"),
+        ]
+        # state topics, and one item of each
+        (spot,) = await state("spots", "A01")
+        assert spot == {"spot": "A01", "zone": "Z1", "status": "free", "ts_ms": now[0]}
+        (sensor,) = await state("sensors", "S01")
+        assert sensor["battery_v"] == 3.1 and not sensor["silent"] and sensor["reports"] == 1
+        assert len(await state("sensors")) == len(SITE.sensors)
+        assert sum(s["silent"] for s in await state("sensors")) == len(SITE.sensors) - 1
+        (site,) = await state("site")
+        assert site["total"] == len(SITE.sensors) and site["free"] == 1
+        assert (await client.query(keys.state("zones", "Z9")))[0].error
+        # tracks: the latest kept per vehicle, a point every 2 s kept in the history
+        for k in range(10):
+            await gw.publish(keys.track("car-1"), _est("car-1", NOW + 1000 * k, float(k)))
+        await asyncio.sleep(0.05)
+        (latest,) = await state("vehicles", "car-1")
+        assert latest["ts_ms"] == NOW + 9000
+        hist = await state("history", vehicle="car-1", since_ms=NOW, until_ms=NOW + 60_000)
+        assert [p["ts_ms"] for p in hist] == [NOW + 1000 * k for k in (0, 2, 4, 6, 8)]
+        assert hist[0]["radius_m"] == pytest.approx((5.991464547107979 * 4.0) ** 0.5)
+        window = await state("history", vehicle="car-1", since_ms=NOW + 3000, until_ms=NOW + 6000)
+        assert [p["ts_ms"] for p in window] == [NOW + 4000, NOW + 6000]
+        assert await state("vehicles", "car-404") == []
+        task.cancel()
+
+    asyncio.run(scenario())
