@@ -1,0 +1,1 @@
+"""The public API: REST and WebSocket for positions, occupancy and guidance (FastAPI)."""

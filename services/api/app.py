@@ -1,0 +1,233 @@
+"""The FastAPI application: REST under ``/api/v1``, the WebSocket, standards, operations.
+
+``create_app(settings)`` builds it; the lifespan opens the Zenoh session (or uses the bus
+it is given, for tests), follows the bus (``LiveState``) and runs the WebSocket
+heartbeat. The process keeps no state of its own beyond that cache: reads of spots,
+zones, panels, sensors, history and guidance are answered by the parking service's
+queryables, reject counts by the gateway's, so replicas behind a load balancer agree.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable, MutableMapping
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Any
+
+import orjson
+from fastapi import FastAPI, Request, Response
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
+
+from services.api.auth import Authority
+from services.api.hub import Hub
+from services.api.live import LiveState
+from services.api.metrics import ApiMetrics
+from services.api.settings import ApiSettings
+from services.bus import Bus
+from services.sites import resolve_site_path
+from shared.keys import SiteKeys
+from shared.site import Site, load_site
+
+__all__ = ["create_app"]
+
+log = logging.getLogger("parkwise.api")
+
+Scope = MutableMapping[str, Any]
+Message = MutableMapping[str, Any]
+Receive = Callable[[], Awaitable[Message]]
+Send = Callable[[Message], Awaitable[None]]
+ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
+
+
+class BodyLimit:
+    """Refuse request bodies over ``max_bytes`` with 413, declared or streamed."""
+
+    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        for name, value in scope.get("headers", []):
+            if name == b"content-length":
+                try:
+                    declared = int(value)
+                except ValueError:
+                    declared = -1
+                if declared < 0 or declared > self.max_bytes:
+                    await self._refuse(send, declared < 0)
+                    return
+        seen = 0
+        started = False
+
+        async def counting_receive() -> Message:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.max_bytes:
+                    raise _TooLarge
+            return message
+
+        async def tracking_send(message: Message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, counting_receive, tracking_send)
+        except _TooLarge:
+            if not started:
+                await self._refuse(send, False)
+
+    async def _refuse(self, send: Send, bad_length: bool) -> None:
+        status = 400 if bad_length else 413
+        detail = "invalid Content-Length" if bad_length else f"body over {self.max_bytes} bytes"
+        body = orjson.dumps({"detail": detail})
+        await send(
+            {
+                "type": "http.response.start",
+                "status": status,
+                "headers": [
+                    (b"content-type", b"application/json"),
+                    (b"content-length", str(len(body)).encode()),
+                ],
+            }
+        )
+        await send({"type": "http.response.body", "body": body})
+
+
+class _TooLarge(Exception):  # noqa: N818 (internal control flow, not an error type)
+    pass
+
+
+def create_app(
+    settings: ApiSettings | None = None,
+    *,
+    site: Site | None = None,
+    bus: Bus | None = None,
+    bus_factory: Callable[[], Awaitable[Bus]] | None = None,
+) -> FastAPI:
+    """The API of one site. With ``bus`` given it is used as is (and not closed)."""
+    from services.api import routes, ws
+
+    settings = settings or ApiSettings()
+    site = site or load_site(resolve_site_path(settings.site))
+    keys = SiteKeys(site.id)
+    metrics = ApiMetrics()
+    hub = Hub()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        own_bus = bus is None
+        if bus is not None:
+            the_bus = bus
+        elif bus_factory is not None:
+            the_bus = await bus_factory()
+        else:
+            from services.bus import BusSettings
+            from services.bus.zenoh_bus import ZenohBus
+
+            the_bus = await ZenohBus.open(BusSettings())
+        live = LiveState(the_bus, keys, hub, metrics, settings.vehicle_max_age_s)
+        app.state.bus = the_bus
+        app.state.live = live
+        live.start()
+        heartbeat = asyncio.create_task(ws.heartbeat(app))
+        token = the_bus.declare_token(keys.alive("api", f"pid-{_pid()}"))
+        log.info("api started", extra={"site": site.id})
+        try:
+            yield
+        finally:
+            heartbeat.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await heartbeat
+            await ws.close_all(app)
+            await live.stop()
+            token.close()
+            if own_bus:
+                await the_bus.close()
+            log.info("api stopped")
+
+    app = FastAPI(
+        title="Parkwise API",
+        version="1.0.0",
+        summary="Vehicle positions, parking occupancy and guidance of a Parkwise site.",
+        description=(
+            "REST under `/api/v1`, live updates on the WebSocket `/api/v1/ws`, NGSI-LD "
+            "entities under `/ngsi-ld/v1`, a DATEX II parking status publication, and "
+            "operations endpoints. Roles: **operator** (OAuth2 password flow, bearer JWT), "
+            "**driver** (bearer JWT from pairing with a vehicle), **panel** (`X-API-Key`)."
+        ),
+        lifespan=lifespan,
+        openapi_tags=[
+            {"name": "auth", "description": "Tokens for operators and drivers"},
+            {"name": "site", "description": "The site, its zones, spots and sensors"},
+            {"name": "vehicles", "description": "Positions, history and guidance"},
+            {"name": "panels", "description": "Guidance panel content"},
+            {"name": "operator", "description": "Operator actions and the audit trail"},
+            {"name": "standards", "description": "NGSI-LD and DATEX II"},
+            {"name": "operations", "description": "Health, readiness and metrics"},
+        ],
+    )
+    app.state.settings = settings
+    app.state.site = site
+    app.state.keys = keys
+    app.state.metrics = metrics
+    app.state.hub = hub
+    app.state.authority = Authority(settings, site.id)
+    app.state.ready_cache = (0.0, None)
+
+    @app.middleware("http")
+    async def timing(request: Request, call_next: Callable[[Request], Awaitable[Response]]) -> Any:
+        t0 = time.perf_counter()
+        status = 500
+        try:
+            response = await call_next(request)
+            status = response.status_code
+            return response
+        finally:
+            route = request.scope.get("route")
+            path = getattr(route, "path", "unmatched")
+            metrics.request_seconds.labels(path, request.method, str(status)).observe(
+                time.perf_counter() - t0
+            )
+
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["GET", "POST", "DELETE"],
+            allow_headers=["Authorization", "Content-Type", "X-API-Key"],
+            max_age=600,
+        )
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+
+    @app.exception_handler(ValueError)
+    async def value_error(_: Request, exc: ValueError) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)[:300]}, status_code=400)
+
+    app.include_router(routes.auth_router)
+    app.include_router(routes.api_router)
+    app.include_router(routes.standards_router)
+    app.include_router(routes.ops_router)
+    app.include_router(ws.router)
+    static = settings.static_dir
+    if static is not None and Path(static).is_dir():
+        app.mount("/", StaticFiles(directory=static, html=True), name="web")
+    return app
+
+
+def _pid() -> int:
+    import os
+
+    return os.getpid()

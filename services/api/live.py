@@ -1,0 +1,162 @@
+"""What the API follows on the bus: estimates, spot, zone and panel changes, refusals.
+
+Every publication becomes one WebSocket frame, built once (``{"type": .., "data": ..}``
+around the payload as it came, which is already the wire contract's JSON) and offered to
+the hub's topics. The latest estimate of each vehicle, with a short trail, is kept for the
+REST reads and for the snapshot a new subscriber gets; everything else is asked of its
+owner (parking, gateway) when needed. That cache is rebuilt from the bus after a restart,
+so any number of API replicas can serve the same site.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import orjson
+
+from services.api.hub import Hub
+from services.api.metrics import ApiMetrics
+from services.bus import Bus, Sample, Subscription
+from shared.keys import SiteKeys
+
+__all__ = ["LiveState", "VehicleEntry"]
+
+log = logging.getLogger("parkwise.api")
+
+_KINDS = ("track", "spot", "zone", "panel", "reject")
+
+
+@dataclass(slots=True)
+class VehicleEntry:
+    """The latest estimate of one vehicle (raw payload and its parsed form) and its trail."""
+
+    payload: bytes
+    data: dict[str, object]
+    ts_ms: int
+    received_s: float
+    trail: deque[tuple[int, float, float]] = field(default_factory=lambda: deque(maxlen=120))
+
+
+class LiveState:
+    """The bus subscriptions of one API process."""
+
+    def __init__(
+        self, bus: Bus, keys: SiteKeys, hub: Hub, metrics: ApiMetrics, max_age_s: float
+    ) -> None:
+        self.bus = bus
+        self.keys = keys
+        self.hub = hub
+        self.metrics = metrics
+        self.max_age_s = max_age_s
+        self.vehicles: dict[str, VehicleEntry] = {}
+        self._tasks: list[asyncio.Task[None]] = []
+        self._subs: list[Subscription[Sample]] = []
+        self._in = {k: metrics.bus_in.labels(k) for k in _KINDS}
+        self._bad = {k: metrics.bus_bad.labels(k) for k in _KINDS}
+        self.received = 0
+
+    def start(self) -> None:
+        k = self.keys
+        plan = [
+            ("track", k.tracks(), self._on_track),
+            ("spot", k.spots(), self._on_spot),
+            ("zone", k.zones(), self._on_zone),
+            ("panel", k.panels(), self._on_panel),
+            ("reject", k.rejects(), self._on_reject),
+        ]
+        for kind, expr, handler in plan:
+            sub = self.bus.subscribe(expr, queue_size=100_000)
+            self._subs.append(sub)
+            self._tasks.append(asyncio.create_task(self._consume(kind, sub, handler)))
+        self._tasks.append(asyncio.create_task(self._expire()))
+
+    async def stop(self) -> None:
+        for t in self._tasks:
+            t.cancel()
+        for t in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await t
+        for s in self._subs:
+            s.close()
+        self._tasks.clear()
+        self._subs.clear()
+
+    async def _consume(self, kind: str, sub: Subscription[Sample], handler: object) -> None:
+        counter, bad = self._in[kind], self._bad[kind]
+        fn = handler  # bound method: (key, payload, data) -> None
+        async for sample in sub:
+            counter.inc()
+            self.received += 1
+            payload = bytes(sample.payload)
+            try:
+                data = orjson.loads(payload)
+            except orjson.JSONDecodeError:
+                bad.inc()
+                continue
+            if not isinstance(data, dict):
+                bad.inc()
+                continue
+            try:
+                fn(sample.key, payload, data)  # type: ignore[operator]
+            except (KeyError, TypeError, ValueError):
+                bad.inc()
+            except Exception:  # a bug here must not stop the feed
+                bad.inc()
+                log.exception("api failed on a bus message", extra={"key": sample.key})
+
+    @staticmethod
+    def frame(kind: str, payload: bytes) -> str:
+        return '{"type":"' + kind + '","data":' + payload.decode() + "}"
+
+    def _on_track(self, key: str, payload: bytes, data: dict[str, object]) -> None:
+        vehicle = key.rsplit("/", 1)[1]
+        ts = data["ts_ms"]
+        if not isinstance(ts, int) or data.get("vehicle") != vehicle:
+            raise ValueError("track payload does not match its key")
+        entry = self.vehicles.get(vehicle)
+        now = time.monotonic()
+        if entry is None:
+            entry = self.vehicles[vehicle] = VehicleEntry(payload, data, ts, now)
+        elif ts >= entry.ts_ms:
+            entry.payload, entry.data, entry.ts_ms, entry.received_s = payload, data, ts, now
+        else:
+            return  # older than what we have
+        lat, lon = data["lat"], data["lon"]
+        if isinstance(lat, float | int) and isinstance(lon, float | int):
+            entry.trail.append((ts, float(lat), float(lon)))
+        self.hub.publish((f"vehicle:{vehicle}", "vehicles", "all"), self.frame("track", payload))
+
+    def _on_spot(self, key: str, payload: bytes, data: dict[str, object]) -> None:
+        zone = data["zone"]
+        self.hub.publish((f"zone:{zone}", "all"), self.frame("spot", payload))
+
+    def _on_zone(self, key: str, payload: bytes, data: dict[str, object]) -> None:
+        zone = key.rsplit("/", 1)[1]
+        self.hub.publish((f"zone:{zone}", "all"), self.frame("zone", payload))
+
+    def _on_panel(self, key: str, payload: bytes, data: dict[str, object]) -> None:
+        panel = key.rsplit("/", 1)[1]
+        self.hub.publish((f"panel:{panel}", "all"), self.frame("panel", payload))
+
+    def _on_reject(self, key: str, payload: bytes, data: dict[str, object]) -> None:
+        _, _, kind, reason = key.rsplit("/", 3)
+        self.metrics.rejects.labels(kind, reason).inc()
+        self.hub.publish(("rejects", "all"), self.frame("reject", payload))
+
+    async def _expire(self) -> None:
+        while True:
+            await asyncio.sleep(5.0)
+            cut = time.monotonic() - self.max_age_s
+            for v in [v for v, e in self.vehicles.items() if e.received_s < cut]:
+                del self.vehicles[v]
+
+    def latest(self, vehicle: str) -> VehicleEntry | None:
+        entry = self.vehicles.get(vehicle)
+        if entry is None or entry.received_s < time.monotonic() - self.max_age_s:
+            return None
+        return entry

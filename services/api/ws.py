@@ -1,0 +1,243 @@
+"""The WebSocket ``/api/v1/ws``: typed frames, subscriptions, heartbeats, bounded queues.
+
+Connect with ``?token=<bearer JWT>`` (operator, driver) or ``?key=<panel key>``. The server
+says ``hello``, then a driver is subscribed to its vehicle and a panel to its panel; an
+operator subscribes to what it wants. Client messages (JSON)::
+
+    {"op": "subscribe",   "topic": "vehicle" | "zone" | "panel" | "vehicles" | "rejects" | "all",
+     "id": "<vehicle, zone or panel id, for the first three>"}
+    {"op": "unsubscribe", "topic": ..., "id": ...}
+    {"op": "ping"}
+
+Server frames: ``{"type": T, "data": ...}`` with T one of ``track`` (a TrackEstimate),
+``spot`` (SpotState), ``zone`` (ZoneState), ``panel`` (PanelState), ``reject`` (Reject);
+and ``hello``, ``subscribed``, ``unsubscribed``, ``heartbeat`` (every
+``ws_heartbeat_s``, with the client's ``dropped`` count), ``pong`` and ``error``. A new
+subscription first gets a snapshot (the current state, as the same frames).
+
+Each client has a bounded queue (``ws_queue`` frames): a slow client loses its oldest
+frames, counted in its heartbeats and in ``/metrics``, and never slows the others.
+Close codes: 4401 bad or missing credentials, 4403 forbidden subscription flood, 1013 too
+many clients.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from typing import Annotated, Any, Literal
+
+import orjson
+from fastapi import APIRouter, FastAPI, Query, WebSocket, WebSocketDisconnect
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from services.api.auth import Authority, Principal
+from services.api.hub import Client, Hub, topic_allowed
+from services.api.live import LiveState
+from services.bus.base import BusError
+from shared.keys import KeySpaceError, check_chunk
+
+__all__ = ["close_all", "heartbeat", "router"]
+
+log = logging.getLogger("parkwise.api")
+router = APIRouter()
+
+Topic = Literal["vehicle", "zone", "panel", "vehicles", "rejects", "all"]
+_WITH_ID = frozenset({"vehicle", "zone", "panel"})
+
+
+class ClientMessage(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    op: Literal["subscribe", "unsubscribe", "ping"]
+    topic: Topic | None = None
+    id: str | None = Field(default=None, max_length=64)
+
+
+def _now_ms() -> int:
+    return time.time_ns() // 1_000_000
+
+
+def _frame(kind: str, data: object) -> str:
+    return orjson.dumps({"type": kind, "data": data}).decode()
+
+
+def _topic_name(msg: ClientMessage) -> str:
+    if msg.topic is None:
+        raise ValueError("topic is required")
+    if msg.topic in _WITH_ID:
+        if msg.id is None:
+            raise ValueError(f"topic {msg.topic} needs an id")
+        check_chunk(msg.id, "id")
+        return f"{msg.topic}:{msg.id}"
+    if msg.id is not None:
+        raise ValueError(f"topic {msg.topic} takes no id")
+    return msg.topic
+
+
+async def _snapshot(app: FastAPI, client: Client, topic: str) -> None:
+    """The current state of a topic, offered to the client as ordinary frames."""
+    live: LiveState = app.state.live
+    keys = app.state.keys
+    bus = app.state.bus
+    timeout = app.state.settings.query_timeout_s
+    kind, _, item = topic.partition(":")
+
+    async def ask(key: str) -> list[Any]:
+        try:
+            replies = await bus.query(key, timeout_s=timeout)
+        except BusError:
+            return []
+        if not replies or replies[0].error:
+            return []
+        out: list[Any] = orjson.loads(replies[0].payload)
+        return out
+
+    if kind == "vehicle":
+        e = live.latest(item)
+        if e is not None:
+            client.offer(live.frame("track", e.payload))
+    if kind in ("vehicles", "all"):
+        for v in list(live.vehicles):
+            e = live.latest(v)
+            if e is not None:
+                client.offer(live.frame("track", e.payload))
+    if kind == "zone":
+        for z in await ask(keys.state("zones", item)):
+            client.offer(_frame("zone", z))
+        for s in await ask(keys.state("spots")):
+            if s["zone"] == item:
+                client.offer(_frame("spot", s))
+    if kind == "panel":
+        for p in await ask(keys.state("panels", item)):
+            client.offer(_frame("panel", p))
+    if kind == "all":
+        for z in await ask(keys.state("zones")):
+            client.offer(_frame("zone", z))
+        for p in await ask(keys.state("panels")):
+            client.offer(_frame("panel", p))
+
+
+async def _pump(ws: WebSocket, client: Client, app: FastAPI) -> None:
+    sent_metric = app.state.metrics.ws_frames_sent
+    while True:
+        frames = await client.next_frames()
+        for f in frames:
+            await ws.send_text(f)
+        client.sent += len(frames)
+        sent_metric.inc(len(frames))
+
+
+@router.websocket("/api/v1/ws")
+async def websocket(
+    ws: WebSocket,
+    token: Annotated[str | None, Query()] = None,
+    key: Annotated[str | None, Query()] = None,
+) -> None:
+    app: FastAPI = ws.app
+    auth: Authority = app.state.authority
+    hub: Hub = app.state.hub
+    settings = app.state.settings
+    await ws.accept()
+    who: Principal | None = auth.principal(token, key)
+    if who is None:
+        await ws.send_text(_frame("error", {"error": "missing or invalid credentials"}))
+        await ws.close(code=4401)
+        return
+    if len(hub.clients) >= settings.ws_max_clients:
+        await ws.close(code=1013)
+        return
+    client = Client(who, settings.ws_queue)
+    hub.add(client)
+    pump = asyncio.create_task(_pump(ws, client, app))
+    client.offer(
+        _frame(
+            "hello",
+            {
+                "role": who.role,
+                "subject": who.subject,
+                "heartbeat_s": settings.ws_heartbeat_s,
+                "queue": settings.ws_queue,
+                "ts_ms": _now_ms(),
+            },
+        )
+    )
+    try:
+        if who.role == "driver":
+            await _subscribe(app, client, f"vehicle:{who.subject}")
+        elif who.role == "panel":
+            await _subscribe(app, client, f"panel:{who.subject}")
+        while True:
+            text = await ws.receive_text()
+            await _handle(app, client, text)
+            if pump.done():
+                break
+    except WebSocketDisconnect:
+        pass
+    finally:
+        hub.remove(client)
+        pump.cancel()
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await pump
+
+
+async def _subscribe(app: FastAPI, client: Client, topic: str) -> None:
+    hub: Hub = app.state.hub
+    hub.subscribe(client, topic)
+    client.offer(_frame("subscribed", {"topic": topic}))
+    await _snapshot(app, client, topic)
+
+
+async def _handle(app: FastAPI, client: Client, text: str) -> None:
+    if len(text) > 4096:
+        client.offer(_frame("error", {"error": "message over 4096 characters"}))
+        return
+    try:
+        msg = ClientMessage.model_validate(orjson.loads(text))
+    except (orjson.JSONDecodeError, ValidationError) as exc:
+        client.offer(_frame("error", {"error": f"bad message: {str(exc)[:200]}"}))
+        return
+    if msg.op == "ping":
+        client.offer(_frame("pong", {"ts_ms": _now_ms()}))
+        return
+    try:
+        topic = _topic_name(msg)
+    except (ValueError, KeySpaceError) as exc:
+        client.offer(_frame("error", {"error": str(exc)}))
+        return
+    if not topic_allowed(client.principal, topic):
+        client.offer(_frame("error", {"error": f"not allowed: {topic}"}))
+        return
+    if msg.op == "subscribe":
+        if len(client.topics) >= 256:
+            client.offer(_frame("error", {"error": "at most 256 subscriptions"}))
+            return
+        await _subscribe(app, client, topic)
+    else:
+        app.state.hub.unsubscribe(client, topic)
+        client.offer(_frame("unsubscribed", {"topic": topic}))
+
+
+async def heartbeat(app: FastAPI) -> None:
+    """Every ``ws_heartbeat_s``: a heartbeat frame to every client; drops into the metrics."""
+    hub: Hub = app.state.hub
+    every = app.state.settings.ws_heartbeat_s
+    dropped_metric = app.state.metrics.ws_frames_dropped
+    while True:
+        await asyncio.sleep(every)
+        now = _now_ms()
+        for c in list(hub.clients):
+            if c.dropped > c.dropped_reported:
+                dropped_metric.inc(c.dropped - c.dropped_reported)
+                c.dropped_reported = c.dropped
+            c.offer(
+                f'{{"type":"heartbeat","data":{{"ts_ms":{now},"dropped":{c.dropped},'
+                f'"sent":{c.sent}}}}}'
+            )
+
+
+async def close_all(app: FastAPI) -> None:
+    """Nothing to close: each connection ends with the server; clients reconnect."""
+    hub: Hub = app.state.hub
+    log.info("closing websockets", extra={"clients": len(hub.clients)})
