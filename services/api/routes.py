@@ -552,6 +552,153 @@ async def audit(
     return [AuditOut.model_validate(i) for i in items]
 
 
+# --- standards -------------------------------------------------------------------------------
+
+NGSI_TYPES = ("OffStreetParking", "ParkingGroup", "ParkingSpot")
+_NGSI_ERRORS = "https://uri.etsi.org/ngsi-ld/errors/"
+
+
+def _ngsi_error(status: int, kind: str, detail: str) -> Response:
+    body = {"type": _NGSI_ERRORS + kind, "title": kind, "detail": detail}
+    return Response(orjson.dumps(body), status_code=status, media_type="application/json")
+
+
+async def _ngsi_views(request: Request, want: set[str]) -> tuple[Any, list[Any], list[Any]]:
+    from services.api import standards as sd
+    from shared.contracts import ZoneState
+
+    site = request.app.state.site
+    keys = request.app.state.keys
+    zones: list[Any] = []
+    spot_views: list[Any] = []
+    if want & {"OffStreetParking", "ParkingGroup"}:
+        items = await ask(request, keys.state("zones"))
+        zones = sd.zone_views(site, [ZoneState.model_validate(z) for z in items])
+    if "ParkingSpot" in want:
+        by_spot = {x.spot: x for x in site.sensors}
+        for item in await ask(request, keys.state("spots")):
+            sensor = by_spot[item["spot"]]
+            spot_views.append(
+                sd.SpotView(
+                    item["spot"],
+                    item["zone"],
+                    item["status"],
+                    item.get("ts_ms"),
+                    sensor.lat,
+                    sensor.lon,
+                )
+            )
+    return sd.site_view(site), zones, spot_views
+
+
+@standards_router.get(
+    "/ngsi-ld/v1/entities",
+    summary="NGSI-LD entities (Smart Data Models): OffStreetParking, ParkingGroup, ParkingSpot",
+    responses={
+        200: {
+            "description": "A list of entities",
+            "content": {"application/ld+json": {}, "application/json": {}},
+        },
+        400: {"description": "Bad request (NGSI-LD error)"},
+        406: {"description": "Not acceptable (NGSI-LD error)"},
+    },
+)
+async def ngsi_entities(
+    request: Request,
+    _: Annotated[Principal, Depends(OPERATOR)],
+    type: Annotated[
+        str | None, Query(description="Comma-separated entity types", examples=["ParkingSpot"])
+    ] = None,
+    id: Annotated[str | None, Query(description="Comma-separated entity ids")] = None,
+    options: Annotated[str | None, Query(examples=["keyValues"])] = None,
+    format: Annotated[str | None, Query(examples=["normalized"])] = None,
+    limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
+    offset: Annotated[int, Query(ge=0)] = 0,
+) -> Response:
+    from services.api import standards as sd
+
+    try:
+        rep = sd.negotiate(request.headers.get("accept"), options, format)
+    except sd.RepresentationError as exc:
+        code = 406 if exc.reason == "not_acceptable" else 400
+        kind = "NotAcceptable" if code == 406 else "BadRequestData"
+        return _ngsi_error(code, kind, str(exc))
+    types = set(NGSI_TYPES) if type is None else {t.strip() for t in type.split(",")}
+    unknown = types - set(NGSI_TYPES)
+    if unknown:
+        # an NGSI-LD broker answers an unknown type with an empty list
+        types -= unknown
+    ids = None if id is None else {i.strip() for i in id.split(",") if i.strip()}
+    site, zones, spot_views = await _ngsi_views(request, types)
+    out: list[dict[str, Any]] = []
+    if "OffStreetParking" in types:
+        out.append(sd.offstreet_parking(site, zones, rep))
+    if "ParkingGroup" in types:
+        out.extend(sd.parking_group(site.site, z, rep) for z in zones)
+    if "ParkingSpot" in types:
+        out.extend(sd.parking_spot(site.site, v, rep) for v in spot_views)
+    if ids is not None:
+        out = [e for e in out if e["id"] in ids]
+    page = out[offset : offset + limit]
+    headers = {**rep.headers(), "NGSILD-Results-Count": str(len(out))}
+    return Response(orjson.dumps(page), media_type=rep.media_type, headers=headers)
+
+
+@standards_router.get(
+    "/ngsi-ld/v1/entities/{entity_id}",
+    summary="One NGSI-LD entity by id (urn:ngsi-ld:<Type>:<site>[:<item>])",
+    responses={
+        200: {"content": {"application/ld+json": {}, "application/json": {}}},
+        404: {"description": "No such entity (NGSI-LD error)"},
+    },
+)
+async def ngsi_entity(
+    request: Request,
+    entity_id: Annotated[str, Path(max_length=200)],
+    _: Annotated[Principal, Depends(OPERATOR)],
+    options: str | None = None,
+    format: str | None = None,
+) -> Response:
+    from services.api import standards as sd
+
+    try:
+        rep = sd.negotiate(request.headers.get("accept"), options, format)
+    except sd.RepresentationError as exc:
+        code = 406 if exc.reason == "not_acceptable" else 400
+        return _ngsi_error(code, "NotAcceptable" if code == 406 else "BadRequestData", str(exc))
+    parts = entity_id.split(":")
+    kind = parts[2] if len(parts) >= 4 and parts[:2] == ["urn", "ngsi-ld"] else None
+    if kind not in NGSI_TYPES:
+        return _ngsi_error(404, "ResourceNotFound", f"no entity {entity_id!r}")
+    site, zones, spot_views = await _ngsi_views(request, {kind})
+    if kind == "OffStreetParking":
+        found = [sd.offstreet_parking(site, zones, rep)]
+    elif kind == "ParkingGroup":
+        found = [sd.parking_group(site.site, z, rep) for z in zones]
+    else:
+        found = [sd.parking_spot(site.site, v, rep) for v in spot_views]
+    for e in found:
+        if e["id"] == entity_id:
+            return Response(orjson.dumps(e), media_type=rep.media_type, headers=rep.headers())
+    return _ngsi_error(404, "ResourceNotFound", f"no entity {entity_id!r}")
+
+
+@standards_router.get(
+    "/api/v1/datex/parking-status",
+    summary="DATEX II 2.3 parking status publication (XML), one record per zone",
+    responses={200: {"content": {"application/xml": {}}, "description": "d2LogicalModel"}},
+)
+async def datex_status(request: Request, _: Annotated[Principal, Depends(OPERATOR)]) -> Response:
+    from services.api import standards as sd
+    from shared.contracts import ZoneState
+
+    site = request.app.state.site
+    items = await ask(request, request.app.state.keys.state("zones"))
+    zones = sd.zone_views(site, [ZoneState.model_validate(z) for z in items])
+    body = sd.datex_parking_status(site.id, site.name, zones, _now_ms())
+    return Response(body, media_type="application/xml")
+
+
 # --- operations -------------------------------------------------------------------------------
 
 
