@@ -22,19 +22,17 @@ site_app = typer.Typer(help="Site files: generate and check.", no_args_is_help=T
 app.add_typer(bench_app, name="bench")
 app.add_typer(site_app, name="site")
 
-SITES_DIR = Path(__file__).resolve().parents[1] / "deploy" / "sites"
 err = Console(stderr=True)
 
 
 def resolve_site_path(site: str) -> Path:
     """A site file path, or the id of a site shipped in ``deploy/sites``."""
-    p = Path(site)
-    if p.exists():
-        return p
-    shipped = SITES_DIR / f"{site}.geojson"
-    if shipped.exists():
-        return shipped
-    raise typer.BadParameter(f"no site file {site!r} and no shipped site of that id")
+    from services.sites import resolve_site_path as resolve
+
+    try:
+        return resolve(site)
+    except FileNotFoundError as exc:
+        raise typer.BadParameter(str(exc)) from exc
 
 
 def open_site(site: str) -> Site:
@@ -373,6 +371,74 @@ def run(
         err.print(f"[red]{exc}[/]")
         raise typer.Exit(1) from exc
     raise typer.Exit(platform.watch(for_seconds))
+
+
+@app.command()
+def api(
+    site: Annotated[
+        str | None, typer.Option(help="Site file or shipped site id (PARKWISE_API_SITE)")
+    ] = None,
+    host: Annotated[str | None, typer.Option(help="Listen address (PARKWISE_API_HOST)")] = None,
+    port: Annotated[int | None, typer.Option(help="Listen port (PARKWISE_API_PORT)")] = None,
+    connect: ConnectOpt = None,
+) -> None:
+    """The public API: REST, WebSocket, NGSI-LD and DATEX II (settings: PARKWISE_API_*)."""
+    import uvicorn
+    from pydantic import ValidationError
+
+    from services.api.app import create_app
+    from services.api.settings import ApiSettings
+    from services.runtime import configure_logging
+
+    overrides = {k: v for k, v in {"site": site, "host": host, "port": port}.items() if v}
+    try:
+        settings = ApiSettings(**overrides)  # type: ignore[arg-type]
+    except ValidationError as exc:
+        err.print(f"[red]invalid API settings:[/] {exc}")
+        raise typer.Exit(2) from exc
+    configure_logging("api", settings.log_level)
+    bus_settings = _bus_settings(connect)
+
+    async def open_bus() -> Any:
+        from services.bus.zenoh_bus import ZenohBus
+
+        return await ZenohBus.open(bus_settings)
+
+    application = create_app(settings, site=open_site(settings.site), bus_factory=open_bus)
+    uvicorn.run(
+        application,
+        host=settings.host,
+        port=settings.port,
+        log_config=None,
+        access_log=False,
+        ws_max_size=64 * 1024,
+        ws_per_message_deflate=settings.ws_compression,
+        ws_ping_interval=20.0,
+        ws_ping_timeout=20.0,
+        timeout_graceful_shutdown=5,
+    )
+
+
+@app.command("hash-password")
+def hash_password(
+    password: Annotated[str, typer.Option(prompt=True, hide_input=True, confirmation_prompt=True)],
+) -> None:
+    """An argon2 hash of an operator password, for PARKWISE_API_OPERATORS."""
+    from argon2 import PasswordHasher
+
+    sys.stdout.write(PasswordHasher().hash(password) + "\n")
+
+
+@app.command("pairing-code")
+def pairing_code(
+    vehicle: Annotated[str, typer.Argument(help="Vehicle id")],
+    site: Annotated[str, typer.Option(help="Site id")] = "uab-campus",
+) -> None:
+    """The code an in-vehicle unit shows to pair a phone (needs the API's secret settings)."""
+    from services.api.auth import Authority
+    from services.api.settings import ApiSettings
+
+    sys.stdout.write(Authority(ApiSettings(), open_site(site).id).pairing_code(vehicle) + "\n")
 
 
 def main() -> None:

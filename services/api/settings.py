@@ -46,6 +46,10 @@ class ApiSettings(BaseSettings):
     ws_queue: int = Field(default=256, ge=1, le=100_000, description="frames kept per client")
     ws_heartbeat_s: float = Field(default=15.0, gt=0, le=600)
     ws_max_clients: int = Field(default=20_000, ge=1)
+    ws_compression: bool = Field(
+        default=False,
+        description="permessage-deflate: smaller frames, but compressed once per client",
+    )
     query_timeout_s: float = Field(default=3.0, gt=0, le=60)
     vehicle_max_age_s: float = Field(default=120.0, gt=0, description="latest estimates kept")
     static_dir: Path | None = Field(default=None, description="web clients to serve at /")

@@ -285,9 +285,17 @@ class ParkingService:
 
     async def on_operator(self, query: Query) -> bytes:
         """Close or reopen a spot for an operator; every attempt goes to the audit trail."""
-        p = query.params
-        action, spot = p.get("action"), p.get("spot", "")
-        actor, reason = p.get("actor", ""), p.get("reason", "")[:500]
+        p: dict[str, object] = dict(query.params)
+        if query.payload:  # the API sends free text (a reason) in the payload, as JSON
+            try:
+                body = orjson.loads(query.payload)
+            except orjson.JSONDecodeError as exc:
+                raise QueryRefused(b'{"error": "payload must be a JSON object"}') from exc
+            if not isinstance(body, dict):
+                raise QueryRefused(b'{"error": "payload must be a JSON object"}')
+            p.update(body)
+        action, spot = p.get("action"), str(p.get("spot", ""))
+        actor, reason = str(p.get("actor", "")), str(p.get("reason", ""))[:500]
         if action not in ("close", "reopen"):
             raise QueryRefused(b'{"error": "action must be close or reopen"}')
         if not actor:
