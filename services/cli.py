@@ -273,7 +273,7 @@ def tracking(
     site: SiteArg,
     shard: Annotated[list[int], typer.Option(help="Shard(s) this instance owns")] = [0],  # noqa: B006
     shards: Annotated[int, typer.Option(min=1, help="Total number of shards")] = 1,
-    tick_ms: Annotated[int, typer.Option(min=1, max=1000)] = 30,
+    tick_ms: Annotated[int, typer.Option(min=1, max=1000)] = 20,
     connect: ConnectOpt = None,
 ) -> None:
     """A tracking instance: one IMM / road tracker per vehicle of its shards."""
@@ -354,15 +354,18 @@ def run(
     shards: Annotated[int, typer.Option(min=1, help="Tracking shards")] = 1,
     listen: Annotated[str, typer.Option(help="Router endpoint")] = "tcp/127.0.0.1:7447",
     no_feed: Annotated[bool, typer.Option("--no-feed", help="Without the simulated feed")] = False,
+    api_port: Annotated[int, typer.Option(help="Port of the API (http://127.0.0.1:PORT)")] = 8000,
     for_seconds: Annotated[
         float | None, typer.Option(help="Stop after this long (default: until Ctrl-C)")
     ] = None,
 ) -> None:
-    """The local platform: router, gateway, tracking and a live simulated feed."""
+    """The local platform: router, gateway, tracking, parking, the API and a simulated feed."""
     from services.launcher import Platform, platform_services
 
     open_site(site)
-    specs = platform_services(site, listen, vehicles=vehicles, shards=shards, feed=not no_feed)
+    specs = platform_services(
+        site, listen, vehicles=vehicles, shards=shards, feed=not no_feed, api_port=api_port
+    )
     platform = Platform(specs, listen)
     try:
         platform.start()
@@ -405,6 +408,12 @@ def api(
         return await ZenohBus.open(bus_settings)
 
     application = create_app(settings, site=open_site(settings.site), bus_factory=open_bus)
+    # uvicorn re-raises the stop signal once it has shut down; what it then meets is this
+    # handler, so a stop on SIGTERM or SIGINT is a clean exit (status 0) like every service
+    import signal
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: sys.exit(0))
     uvicorn.run(
         application,
         host=settings.host,

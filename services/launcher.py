@@ -44,6 +44,7 @@ def platform_services(
     shards: int = 1,
     feed: bool = True,
     speed: float = 1.0,
+    api_port: int = 8000,
 ) -> list[ServiceSpec]:
     """The processes of the local platform, in start order."""
     out = [
@@ -57,6 +58,7 @@ def platform_services(
             )
         )
     out.append(ServiceSpec("parking", ("parking", site)))
+    out.append(ServiceSpec("api", ("api", "--site", site, "--port", str(api_port))))
     if feed:
         out.append(
             ServiceSpec("feed", ("feed", site, "--vehicles", str(vehicles), "--speed", str(speed)))

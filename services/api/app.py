@@ -184,7 +184,9 @@ def create_app(
     app.state.keys = keys
     app.state.metrics = metrics
     app.state.hub = hub
-    app.state.authority = Authority(settings, site.id)
+    app.state.authority = Authority(settings, site.id, tuple(p.id for p in site.panels))
+    for default in app.state.authority.dev_defaults:
+        log.warning("development mode default credentials", extra={"credential": default})
     app.state.ready_cache = (0.0, None)
 
     @app.middleware("http")

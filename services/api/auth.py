@@ -28,7 +28,7 @@ from argon2.exceptions import InvalidHashError, VerificationError
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import APIKeyHeader, OAuth2PasswordBearer
 
-from services.api.settings import ApiSettings
+from services.api.settings import DEV_OPERATOR, DEV_PASSWORD, ApiSettings
 
 __all__ = [
     "ANY",
@@ -62,19 +62,29 @@ class Principal:
 class Authority:
     """Credentials of one API process: checks passwords and keys, issues and reads tokens."""
 
-    def __init__(self, settings: ApiSettings, site_id: str) -> None:
+    def __init__(self, settings: ApiSettings, site_id: str, panels: tuple[str, ...] = ()) -> None:
         self.settings = settings
         self.site_id = site_id
         self._secret = settings.secret_key.get_secret_value().encode()
+        self._operators = {u: h.get_secret_value() for u, h in settings.operators.items()}
         self._panel_keys = {
             panel: key.get_secret_value().encode() for panel, key in settings.panel_keys.items()
         }
+        self.dev_defaults: list[str] = []
+        if settings.mode == "development":
+            if not self._operators:
+                self._operators[DEV_OPERATOR] = _hasher.hash(DEV_PASSWORD)
+                self.dev_defaults.append(f"operator {DEV_OPERATOR!r} / {DEV_PASSWORD!r}")
+            for panel in panels:
+                if panel not in self._panel_keys:
+                    self._panel_keys[panel] = f"dev-{panel}".encode()
+                    self.dev_defaults.append(f"panel {panel!r} key 'dev-{panel}'")
 
     # -- operators -----------------------------------------------------------------------
 
     def check_password(self, user: str, password: str) -> bool:
-        hashed = self.settings.operators.get(user)
-        target = _DUMMY_HASH if hashed is None else hashed.get_secret_value()
+        hashed = self._operators.get(user)
+        target = _DUMMY_HASH if hashed is None else hashed
         try:
             ok: bool = _hasher.verify(target, password)
         except (VerificationError, InvalidHashError):

@@ -3,6 +3,10 @@
 Maps are JSON, e.g. ``PARKWISE_API_OPERATORS='{"alice": "$argon2id$..."}'`` (hashes from
 ``parkwise hash-password``) and ``PARKWISE_API_PANEL_KEYS='{"P1": "a-long-random-key"}'``.
 
+In ``development`` mode (the default, for ``make run`` on one machine), with no operators
+configured there is one, ``operator`` with password ``parkwise``, and a panel with no key
+configured has the key ``dev-<panel id>``; both are logged at start. Never in production.
+
 In ``production`` mode the service refuses to start with the development secret, a secret
 shorter than 32 characters, a panel key shorter than 16, or an operator whose password is
 not an argon2 hash: a city deployment cannot run on defaults by accident.
@@ -17,9 +21,11 @@ from typing import Annotated, Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-__all__ = ["DEV_SECRET", "ApiSettings"]
+__all__ = ["DEV_OPERATOR", "DEV_PASSWORD", "DEV_SECRET", "ApiSettings"]
 
 DEV_SECRET = "parkwise-development-secret-do-not-use-in-production"
+DEV_OPERATOR = "operator"
+DEV_PASSWORD = "parkwise"
 Origins = Annotated[list[str], NoDecode]
 
 

@@ -1,12 +1,13 @@
 """The tracking service: one tracker per shard, measurements in, track estimates out.
 
 It subscribes to ``.../meas/<shard>/**`` for each shard it owns, gathers the measurements
-that arrive within one tick (``tick_ms``, 20-50 ms) into one batch for the batched engine,
-and publishes one ``TrackEstimate`` per update on ``.../track/<vehicle>``. Once a second
-it marks silent tracks coasting, publishes their predicted estimates, and deletes tracks
-silent past the deletion time. It declares a liveliness token per shard it owns, so that
-its ownership of a shard is visible to everyone on the bus. A malformed measurement is
-counted and skipped (the gateway should never let one through).
+that arrive within one tick (``tick_ms``, 20-50 ms, on a fixed grid of ticks) into one batch
+for the batched engine, and publishes one ``TrackEstimate`` per update on
+``.../track/<vehicle>``. Once a second it marks silent tracks coasting, publishes their
+predicted estimates, and deletes tracks silent past the deletion time. It declares a
+liveliness token per shard it owns, so that its ownership of a shard is visible to everyone
+on the bus. A malformed measurement is counted and skipped (the gateway should never let one
+through).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
@@ -44,7 +46,7 @@ class TrackingService:
         shards: Sequence[int] = (0,),
         n_shards: int = 1,
         config: TrackerConfig | None = None,
-        tick_ms: int = 30,
+        tick_ms: int = 20,
         instance: str = "tracking",
         clock_ms: Callable[[], int] = _wall_ms,
     ) -> None:
@@ -119,7 +121,11 @@ class TrackingService:
                 if queue.empty():
                     with contextlib.suppress(TimeoutError):  # wake once a second at least
                         batch.append(await asyncio.wait_for(queue.get(), 1.0))
-                deadline = asyncio.get_running_loop().time() + self.tick_ms / 1000.0
+                # ticks on a fixed grid: a report waits for the next tick boundary (on
+                # average half a tick), not a whole tick after it arrived
+                tick = self.tick_ms / 1000.0
+                now_s = asyncio.get_running_loop().time()
+                deadline = (math.floor(now_s / tick) + 1) * tick
                 while True:
                     while not queue.empty():
                         batch.append(queue.get_nowait())

@@ -70,7 +70,7 @@ def test_routes_accepted_reports_and_publishes_refusals(site: Site) -> None:
             ("rssi", "source_mismatch"): 1,
             ("occupancy", "schema"): 1,
         }
-        assert [r["reason"] for r in summary["recent"]][0] == "schema"  # newest first
+        assert summary["recent"][0]["reason"] == "schema"  # newest first
         for sample in got:
             report = decode(RssiReport, sample.payload)
             _, shard, vehicle = parse_meas(sample.key)

@@ -15,10 +15,14 @@ from services.launcher import Platform, ServiceSpec
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _free_endpoint() -> str:
+def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+        return int(s.getsockname()[1])
+
+
+def _free_endpoint() -> str:
+    return f"tcp/127.0.0.1:{_free_port()}"
 
 
 def test_platform_runs_every_service_and_stops_cleanly(tmp_path: Path) -> None:
@@ -33,6 +37,8 @@ def test_platform_runs_every_service_and_stops_cleanly(tmp_path: Path) -> None:
             _free_endpoint(),
             "--vehicles",
             "2",
+            "--api-port",
+            str(_free_port()),
             "--for-seconds",
             "12",
         ],
@@ -44,13 +50,14 @@ def test_platform_runs_every_service_and_stops_cleanly(tmp_path: Path) -> None:
     )
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     lines = out.stdout.splitlines()
-    for name in ("router", "gateway", "tracking-0", "parking", "feed"):
+    for name in ("router", "gateway", "tracking-0", "parking", "api", "feed"):
         mine = [ln for ln in lines if ln.startswith(name)]
         assert mine, f"no output from {name}"
     stats = [ln for ln in lines if '"final stats"' in ln]
     assert any(ln.startswith("tracking-0") and '"estimates"' in ln for ln in stats), stats
     assert any(ln.startswith("gateway") and '"accepted_rssi"' in ln for ln in stats), stats
     assert sum('"stopped"' in ln or "router stopped" in ln for ln in lines) == 5
+    assert any(ln.startswith("api") and '"api stopped"' in ln for ln in lines)
     assert any(ln.startswith("parking") and '"changes"' in ln for ln in stats), stats
 
 
