@@ -162,6 +162,20 @@ def bench_gateway(
     emit_json_line(gateway.run(reports=reports, console=Console()))
 
 
+@bench_app.command("api")
+def bench_api(
+    duration: Annotated[float, typer.Option(min=1.0, help="Seconds of each load phase")] = 10.0,
+    concurrency: Annotated[int, typer.Option(min=1, help="HTTP clients")] = 16,
+    vehicles: Annotated[int, typer.Option(min=1, help="Live vehicles")] = 200,
+    ws_clients: Annotated[int, typer.Option(min=1, help="WebSocket clients")] = 1000,
+    ws_rate: Annotated[float, typer.Option(min=0.1, help="Probe estimates a second")] = 10.0,
+) -> None:
+    """API latency under load from a second process, and WebSocket fan-out."""
+    from services.bench.api import run as run_api
+
+    emit_json_line(run_api(duration, concurrency, vehicles, ws_clients, ws_rate, console=err))
+
+
 @bench_app.command("guidance")
 def bench_guidance(
     spots: Annotated[int, typer.Option(min=100)] = 50_000,

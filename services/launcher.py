@@ -74,6 +74,7 @@ class Platform:
     endpoint: str
     console: Console = field(default_factory=lambda: Console(highlight=False))
     stop_timeout_s: float = 5.0
+    env: dict[str, str] = field(default_factory=dict)  # on top of this process's environment
     procs: dict[str, subprocess.Popen[str]] = field(default_factory=dict)
     _threads: list[threading.Thread] = field(default_factory=list)
     _stopping: bool = False
@@ -105,6 +106,7 @@ class Platform:
             **os.environ,
             "PARKWISE_BUS_CONNECT": f'["{self.endpoint}"]',
             "PYTHONUNBUFFERED": "1",
+            **self.env,
         }
         for i, spec in enumerate(self.services):
             proc = subprocess.Popen(

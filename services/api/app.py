@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import orjson
-from fastapi import FastAPI, Request, Response
+from fastapi import FastAPI, Request
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
@@ -106,6 +106,36 @@ class BodyLimit:
         await send({"type": "http.response.body", "body": body})
 
 
+class Timing:
+    """Request latency by route template into the metrics (a plain ASGI middleware)."""
+
+    def __init__(self, app: ASGIApp, metrics: ApiMetrics) -> None:
+        self.app = app
+        self.metrics = metrics
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        t0 = time.perf_counter()
+        status = 500
+
+        async def send_status(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_status)
+        finally:
+            route = scope.get("route")
+            path = getattr(route, "path", "unmatched")
+            self.metrics.request_seconds.labels(path, scope["method"], str(status)).observe(
+                time.perf_counter() - t0
+            )
+
+
 class _TooLarge(Exception):  # noqa: N818 (internal control flow, not an error type)
     pass
 
@@ -189,20 +219,7 @@ def create_app(
         log.warning("development mode default credentials", extra={"credential": default})
     app.state.ready_cache = (0.0, None)
 
-    @app.middleware("http")
-    async def timing(request: Request, call_next: Callable[[Request], Awaitable[Response]]) -> Any:
-        t0 = time.perf_counter()
-        status = 500
-        try:
-            response = await call_next(request)
-            status = response.status_code
-            return response
-        finally:
-            route = request.scope.get("route")
-            path = getattr(route, "path", "unmatched")
-            metrics.request_seconds.labels(path, request.method, str(status)).observe(
-                time.perf_counter() - t0
-            )
+    app.add_middleware(Timing, metrics=metrics)
 
     if settings.cors_origins:
         app.add_middleware(

@@ -164,7 +164,7 @@ oauth2 = OAuth2PasswordBearer(
 api_key = APIKeyHeader(name="X-API-Key", auto_error=False, description="A panel's key")
 
 
-def authority(request: Request) -> Authority:
+async def authority(request: Request) -> Authority:  # async: no thread hop per request
     auth: Authority = request.app.state.authority
     return auth
 
@@ -183,7 +183,7 @@ class Access:
     def __repr__(self) -> str:
         return f"Access({', '.join(sorted(self.roles))}, own={self.own})"
 
-    def __call__(
+    async def __call__(
         self,
         request: Request,
         auth: Annotated[Authority, Depends(authority)],

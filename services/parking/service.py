@@ -29,6 +29,7 @@ import logging
 import time
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
+from typing import TypeVar
 
 import orjson
 from sqlalchemy import Engine
@@ -66,6 +67,8 @@ from shared.keys import KeySpaceError, SiteKeys, check_chunk, parse_state_query
 from shared.site import Site
 
 __all__ = ["STATE_TOPICS", "ParkingService"]
+
+R = TypeVar("R")
 
 STATE_TOPICS = ("zones", "spots", "panels", "sensors", "vehicles", "history", "audit", "site")
 
@@ -110,6 +113,7 @@ class ParkingService:
         self._pruned_ms = 0
         self.spot_ms: dict[str, int] = {}
         self.counters: Counter[str] = Counter()
+        self._db_lock = asyncio.Lock()
         with Session(engine) as s, s.begin():
             load_site(s, site, clock_ms())
 
@@ -117,24 +121,50 @@ class ParkingService:
 
     async def on_report(self, payload: bytes) -> list[SpotChange]:
         """Apply one occupancy report; persist and publish what it changed."""
-        try:
-            report = decode(OccupancyReport, payload)
-        except ContractError as exc:
-            self.counters[f"bad_report_{exc.reason}"] += 1
-            return []
-        result = self.book.apply(report, self.clock_ms())
-        if not result.accepted:
-            self.counters[f"ignored_{result.reason}"] += 1
-            return []
-        await self._commit(list(result.changes))
-        return list(result.changes)
+        return await self.on_reports([payload])
+
+    async def on_reports(self, payloads: Sequence[bytes]) -> list[SpotChange]:
+        """Apply a batch of occupancy reports; persist them in one transaction, publish."""
+        now = self.clock_ms()
+        changes: list[SpotChange] = []
+        for payload in payloads:
+            try:
+                report = decode(OccupancyReport, payload)
+            except ContractError as exc:
+                self.counters[f"bad_report_{exc.reason}"] += 1
+                continue
+            result = self.book.apply(report, now)
+            if not result.accepted:
+                self.counters[f"ignored_{result.reason}"] += 1
+                continue
+            changes.extend(result.changes)
+        await self._commit(changes)
+        return changes
+
+    async def _write(self, fn: Callable[[Session], object]) -> None:
+        """Run one write transaction off the event loop (queries go on meanwhile), in order."""
+
+        def work() -> None:
+            with Session(self.db) as s, s.begin():
+                fn(s)
+
+        async with self._db_lock:
+            await asyncio.to_thread(work)
+
+    async def _read(self, fn: Callable[[Session], R]) -> R:
+        """Run a read off the event loop."""
+
+        def work() -> R:
+            with Session(self.db) as s:
+                return fn(s)
+
+        return await asyncio.to_thread(work)
 
     async def _commit(self, changes: Sequence[SpotChange]) -> None:
         if not changes:
             return
         events = [SpotEvent(c.spot, str(c.new), c.ts_ms, str(c.cause), c.seq) for c in changes]
-        with Session(self.db) as s, s.begin():
-            apply_events(s, self.site.id, events)
+        await self._write(lambda s: apply_events(s, self.site.id, events))
         self.guidance.apply_many(changes)
         touched = self.zones.apply_many(changes)
         now = self.clock_ms()
@@ -191,24 +221,28 @@ class ParkingService:
         now = self.clock_ms()
         await self._commit(self.book.expire(now))
         self.guidance.expire(now)
-        self.flush_history(now)
+        await self.flush_history(now)
         stale = [v for v, e in self.vehicles.items() if now - e.ts_ms > self.vehicle_max_age_ms]
         for v in stale:
             del self.vehicles[v]
 
-    def flush_history(self, now_ms: int) -> None:
+    async def flush_history(self, now_ms: int) -> None:
         """Write the sampled track points; once an hour, drop those past the retention."""
         points, self._history = self._history, []
         prune = now_ms - self._pruned_ms >= 3_600_000
         if not points and not prune:
             return
-        with Session(self.db) as s, s.begin():
+        if prune:
+            self._pruned_ms = now_ms
+
+        def write(s: Session) -> None:
             if points:
                 self.counters["history_points"] += write_track_points(s, self.site.id, points)
             if prune:
-                self._pruned_ms = now_ms
                 cut = now_ms - self.history_retention_ms
                 self.counters["history_pruned"] += prune_track_points(s, self.site.id, cut)
+
+        await self._write(write)
 
     # -- guidance ----------------------------------------------------------------------------
 
@@ -309,8 +343,8 @@ class ParkingService:
                 self.book.close(spot, now) if action == "close" else self.book.reopen(spot, now)
             )
             result = "changed" if changes else "unchanged"
-        with Session(self.db) as s, s.begin():
-            record_audit(s, self.site.id, AuditRecord(now, actor, action, spot, reason, result))
+        record = AuditRecord(now, actor, action, spot, reason, result)
+        await self._write(lambda s: record_audit(s, self.site.id, record))
         self.counters[f"operator_{action}_{result}"] += 1
         if result == "unknown_spot":
             raise QueryRefused(b'{"error": "unknown spot"}')
@@ -400,17 +434,18 @@ class ParkingService:
             until = self._int_param(query.params, "until_ms", now)
             since = self._int_param(query.params, "since_ms", until - 3_600_000)
             limit = max(1, min(self._int_param(query.params, "limit", 10_000), 100_000))
-            self.flush_history(now)
-            with Session(self.db) as s:
-                points = track_history(s, self.site.id, vehicle, since, until, limit)
+            await self.flush_history(now)
+            points = await self._read(
+                lambda s: track_history(s, self.site.id, vehicle, since, until, limit)
+            )
             items = [p.__dict__ for p in points]
         elif topic == "audit":
             since = self._int_param(query.params, "since_ms", 0)
             limit = max(1, min(self._int_param(query.params, "limit", 500), 10_000))
-            with Session(self.db) as s:
-                items = [
-                    r.__dict__ for r in audit_records(s, self.site.id, since_ms=since, limit=limit)
-                ]
+            records = await self._read(
+                lambda s: audit_records(s, self.site.id, since_ms=since, limit=limit)
+            )
+            items = [r.__dict__ for r in records]
         elif topic == "site":
             c = self.zones.site(now)
             items = [
@@ -452,8 +487,11 @@ class ParkingService:
 
         async def consume_changes() -> None:
             async for sample in changes:
+                batch = [bytes(sample.payload)]  # and whatever else is waiting: one commit
+                while len(batch) < 2000 and (more := changes.get_nowait()) is not None:
+                    batch.append(bytes(more.payload))
                 try:
-                    await self.on_report(bytes(sample.payload))
+                    await self.on_reports(batch)
                 except Exception:  # one bad change must not stop the service
                     self.counters["internal_errors"] += 1
                     log.exception("parking failed on a report")

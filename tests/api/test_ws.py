@@ -70,6 +70,9 @@ def _now() -> int:
 async def test_operator_subscribes_and_gets_typed_frames_and_heartbeats(tmp_path: Path) -> None:
     async with served(tmp_path) as (s, url):
         await s.field.publish(KEYS.occupancy_report("S01"), occupancy("S01", 1, False, _now()))
+        async with asyncio.timeout(3):
+            while s.parking.counters["changes"] < 1:  # applied before the client connects
+                await asyncio.sleep(0.01)
         async with connect(f"{url}?token={s.token_of(s.operator)}") as ws:
             hello = orjson.loads(await ws.recv())
             assert hello["type"] == "hello" and hello["data"]["role"] == "operator"
@@ -81,7 +84,10 @@ async def test_operator_subscribes_and_gets_typed_frames_and_heartbeats(tmp_path
             (track,) = [f for f in await frames_until(ws, lambda f: f["type"] == "track")]
             assert track["data"]["vehicle"] == "car-9" and track["data"]["x_m"] == 3.0
             await s.field.publish(KEYS.occupancy_report("S01"), occupancy("S01", 2, True, _now()))
-            got = await frames_until(ws, lambda f: f["type"] == "panel")
+            got = await frames_until(
+                ws, lambda f: f["type"] == "spot" and f["data"]["status"] == "occupied"
+            )
+            got += await frames_until(ws, lambda f: f["type"] == "panel")
             kinds = [f["type"] for f in got]
             assert "spot" in kinds and "zone" in kinds
             spot = next(f for f in got if f["type"] == "spot")["data"]

@@ -1,0 +1,129 @@
+"""The load side of ``parkwise bench api``, run as its own process.
+
+    python -m services.bench.api_load http --url U --token T --vehicles car-0,car-1 ...
+    python -m services.bench.api_load ws --url U --token T --clients 1000 --duration 10
+
+``http``: ``--concurrency`` workers loop for ``--duration`` seconds over the vehicles, each
+request alternating between the vehicle-position and the guidance endpoint, and print one
+JSON line with every latency (ms) per endpoint and the status counts. ``ws``: opens
+``--clients`` WebSocket connections subscribed to ``vehicle:<probe>``, then records, for
+every track frame, its delivery delay (receive wall clock minus the frame's ``ts_ms``,
+which the publisher stamps at publish time) and prints one JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+import time
+from collections import Counter
+from typing import Any
+
+import httpx
+import orjson
+from websockets.asyncio.client import connect
+
+__all__ = ["main"]
+
+
+async def http_load(args: argparse.Namespace) -> dict[str, Any]:
+    vehicles = args.vehicles.split(",")
+    headers = {"Authorization": f"Bearer {args.token}"}
+    lat: dict[str, list[float]] = {"position": [], "guidance": []}
+    status: Counter[str] = Counter()
+    limits = httpx.Limits(
+        max_connections=args.concurrency, max_keepalive_connections=args.concurrency
+    )
+    async with httpx.AsyncClient(
+        base_url=args.url, headers=headers, limits=limits, timeout=10
+    ) as c:
+        stop_at = time.perf_counter() + args.duration
+
+        async def worker(w: int) -> None:
+            k = w
+            while time.perf_counter() < stop_at:
+                v = vehicles[k % len(vehicles)]
+                kind = "position" if k % 2 == 0 else "guidance"
+                t0 = time.perf_counter()
+                if kind == "position":
+                    r = await c.get(f"/api/v1/vehicles/{v}")
+                else:
+                    r = await c.post(f"/api/v1/vehicles/{v}/guidance")
+                lat[kind].append((time.perf_counter() - t0) * 1000.0)
+                status[f"{kind}_{r.status_code}"] += 1
+                k += args.concurrency
+
+        t0 = time.perf_counter()
+        await asyncio.gather(*(worker(w) for w in range(args.concurrency)))
+        elapsed = time.perf_counter() - t0
+    return {"latency_ms": lat, "status": dict(status), "elapsed_s": elapsed}
+
+
+async def ws_load(args: argparse.Namespace) -> dict[str, Any]:
+    url = f"{args.url.replace('http://', 'ws://')}/api/v1/ws?token={args.token}"
+    sub = orjson.dumps({"op": "subscribe", "topic": "vehicle", "id": args.probe}).decode()
+    delays: list[float] = []
+    frames = Counter[str]()
+    dropped: dict[int, int] = {}
+    ready = 0
+    all_ready = asyncio.Event()
+    stop = asyncio.Event()
+
+    async def client(i: int) -> None:
+        nonlocal ready
+        async with connect(url, max_queue=None, compression=None, open_timeout=60) as ws:
+            await ws.send(sub)
+            while True:
+                f = orjson.loads(await ws.recv())
+                if f["type"] == "subscribed":
+                    break
+            ready += 1
+            if ready == args.clients:
+                all_ready.set()
+            while not stop.is_set():
+                try:
+                    text = await asyncio.wait_for(ws.recv(), 0.5)
+                except TimeoutError:
+                    continue
+                now_ms = time.time_ns() / 1e6
+                f = orjson.loads(text)
+                kind = f["type"]
+                frames[kind] += 1
+                if kind == "track" and all_ready.is_set():
+                    delays.append(now_ms - f["data"]["ts_ms"])
+                elif kind == "heartbeat":
+                    dropped[i] = f["data"]["dropped"]
+
+    tasks = []
+    for i in range(args.clients):  # connect in waves: the server accepts a burst at a time
+        tasks.append(asyncio.create_task(client(i)))
+        if i % 50 == 49:
+            await asyncio.sleep(0.05)
+    await asyncio.wait_for(all_ready.wait(), 120)
+    sys.stdout.write(orjson.dumps({"ready": args.clients}).decode() + "\n")
+    sys.stdout.flush()
+    await asyncio.sleep(args.duration)
+    stop.set()
+    await asyncio.gather(*tasks, return_exceptions=True)
+    return {"delays_ms": delays, "frames": dict(frames), "dropped": sum(dropped.values())}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="api_load")
+    p.add_argument("mode", choices=["http", "ws"])
+    p.add_argument("--url", required=True)
+    p.add_argument("--token", required=True)
+    p.add_argument("--duration", type=float, default=10.0)
+    p.add_argument("--vehicles", default="")
+    p.add_argument("--concurrency", type=int, default=16)
+    p.add_argument("--clients", type=int, default=1000)
+    p.add_argument("--probe", default="probe-0")
+    args = p.parse_args(argv)
+    out = asyncio.run(http_load(args) if args.mode == "http" else ws_load(args))
+    sys.stdout.write(orjson.dumps(out).decode() + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
