@@ -16,6 +16,7 @@ kind and reason) and the most recent refusals.
 from __future__ import annotations
 
 import logging
+import re
 import time
 from collections import Counter, deque
 from collections.abc import Callable
@@ -32,6 +33,14 @@ from shared.site import Site
 __all__ = ["GatewayService"]
 
 log = logging.getLogger("parkwise.gateway")
+
+# shared.contracts.Identifier: what a Reject may name as its source
+_IDENTIFIER = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.:-]{0,63}")
+
+
+def _reject_source(*candidates: str | None) -> str | None:
+    """The first candidate that is an identifier (a Reject's source must be one), else None."""
+    return next((c for c in candidates if c and _IDENTIFIER.fullmatch(c)), None)
 
 
 def _wall_ms() -> int:
@@ -128,7 +137,7 @@ class GatewayService:
             kind="rssi" if refusal.kind == "rssi" else "occupancy",
             reason=str(refusal.reason),
             detail=refusal.detail[:500],
-            source=refusal.source or key_source,
+            source=_reject_source(refusal.source, key_source),
             key=key[:500],
             size_bytes=len(payload),
             gateway_ms=now,

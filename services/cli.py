@@ -176,6 +176,20 @@ def bench_api(
     emit_json_line(run_api(duration, concurrency, vehicles, ws_clients, ws_rate, console=err))
 
 
+@bench_app.command("e2e")
+def bench_e2e(
+    vehicles: Annotated[
+        int, typer.Option(min=1, help="Simulated vehicles, 1 report/s each")
+    ] = 5000,
+    duration: Annotated[float, typer.Option(min=3.0, help="Seconds of traffic")] = 30.0,
+    shards: Annotated[int, typer.Option(min=1, help="Tracking shards")] = 2,
+) -> None:
+    """The whole platform: report publish to position on a WebSocket, and messages lost."""
+    from services.bench.e2e import run as run_e2e
+
+    emit_json_line(run_e2e(vehicles, duration, shards=shards, console=err))
+
+
 @bench_app.command("guidance")
 def bench_guidance(
     spots: Annotated[int, typer.Option(min=100)] = 50_000,
@@ -462,6 +476,15 @@ def pairing_code(
     from services.api.settings import ApiSettings
 
     sys.stdout.write(Authority(ApiSettings(), open_site(site).id).pairing_code(vehicle) + "\n")
+
+
+def _register_plugins() -> None:
+    from services.bench.hostile import register as register_hostile_bench
+
+    register_hostile_bench(bench_app)
+
+
+_register_plugins()
 
 
 def main() -> None:

@@ -5,7 +5,8 @@
 
 ``http``: ``--concurrency`` workers loop for ``--duration`` seconds over the vehicles, each
 request alternating between the vehicle-position and the guidance endpoint, and print one
-JSON line with every latency (ms) per endpoint and the status counts. ``ws``: opens
+JSON line with every latency (ms) per endpoint and the status counts. ``sink``: one
+operator client on every estimate (``parkwise bench e2e``). ``ws``: opens
 ``--clients`` WebSocket connections subscribed to ``vehicle:<probe>``, then records, for
 every track frame, its delivery delay (receive wall clock minus the frame's ``ts_ms``,
 which the publisher stamps at publish time) and prints one JSON line.
@@ -109,9 +110,48 @@ async def ws_load(args: argparse.Namespace) -> dict[str, Any]:
     return {"delays_ms": delays, "frames": dict(frames), "dropped": sum(dropped.values())}
 
 
+async def sink(args: argparse.Namespace) -> dict[str, Any]:
+    """One operator client on every vehicle's estimates, until ``--duration`` or stdin closes.
+
+    For each track frame: its delay (receive wall clock minus ``ts_ms``, which the feeder
+    stamps at publish) and its ``(vehicle, ts_ms)``, to count distinct deliveries.
+    """
+    url = f"{args.url.replace('http://', 'ws://')}/api/v1/ws?token={args.token}"
+    delays: list[float] = []
+    seen: set[tuple[str, int]] = set()
+    dropped = 0
+    coasting = 0
+    async with connect(url, max_queue=None, compression=None, max_size=None) as ws:
+        await ws.send(orjson.dumps({"op": "subscribe", "topic": "vehicles"}).decode())
+        while orjson.loads(await ws.recv())["type"] != "subscribed":
+            pass
+        sys.stdout.write(orjson.dumps({"ready": 1}).decode() + "\n")
+        sys.stdout.flush()
+        stop_at = time.monotonic() + args.duration
+        while time.monotonic() < stop_at:
+            try:
+                text = await asyncio.wait_for(ws.recv(), 0.5)
+            except TimeoutError:
+                continue
+            now_ms = time.time_ns() / 1e6
+            f = orjson.loads(text)
+            if f["type"] == "track":
+                d = f["data"]
+                if d["status"] == "coasting":
+                    coasting += 1
+                    continue
+                key = (d["vehicle"], d["ts_ms"])
+                if key not in seen:
+                    seen.add(key)
+                    delays.append(now_ms - d["ts_ms"])
+            elif f["type"] == "heartbeat":
+                dropped = f["data"]["dropped"]
+    return {"delays_ms": delays, "delivered": len(seen), "dropped": dropped, "coasting": coasting}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="api_load")
-    p.add_argument("mode", choices=["http", "ws"])
+    p.add_argument("mode", choices=["http", "ws", "sink"])
     p.add_argument("--url", required=True)
     p.add_argument("--token", required=True)
     p.add_argument("--duration", type=float, default=10.0)
@@ -120,7 +160,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--clients", type=int, default=1000)
     p.add_argument("--probe", default="probe-0")
     args = p.parse_args(argv)
-    out = asyncio.run(http_load(args) if args.mode == "http" else ws_load(args))
+    runner = {"http": http_load, "ws": ws_load, "sink": sink}[args.mode]
+    out = asyncio.run(runner(args))
     sys.stdout.write(orjson.dumps(out).decode() + "\n")
     return 0
 

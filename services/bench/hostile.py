@@ -34,10 +34,10 @@ Messages on keys outside the key space (``field/rssi/obu é``, ``field/rssi/*``,
 sent too; the gateway counts them (``bad_keys``, ``ignored_keys``) and publishes no
 ``Reject`` for them, so they are reported apart, against the gateway's final stats.
 
-Known gateway bugs (``KNOWN_BUGS``): a bad message whose ``Reject`` the gateway cannot
-build, because the source it names is not an identifier, gets no ``Reject`` at all (the
-gateway counts an internal error and goes on). Such messages are flagged ``known_bug``;
-``include_known_bugs=False`` leaves them out.
+Odd sources (``ODD_SOURCES``): a bad message whose station or sensor (in its payload or
+its key) is not an identifier must still get a ``Reject``, one that names no source or
+the other, valid one. Such messages are flagged ``odd_source``; ``include_odd_sources=False``
+leaves them out.
 
     python -m services.bench.hostile --bad 10000 --seed 0 --rate 300
 """
@@ -57,10 +57,11 @@ import sys
 import tempfile
 import time
 from collections import Counter, deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal, Protocol
+from unittest import mock
 
 import orjson
 import typer
@@ -69,7 +70,6 @@ from rich.table import Table
 
 from gateway.validation import GatewayLimits, Reason
 from services.bus import BusSettings, Sample, Subscription
-from services.bus.zenoh_bus import ZenohBus
 from shared.contracts import ContractError, OccupancyReport, Reject, RssiReport, validate
 from shared.keys import SiteKeys, parse_meas, parse_occupancy_change, shard_of
 from shared.site import load_site
@@ -78,7 +78,7 @@ if TYPE_CHECKING:
     from hypothesis.strategies import SearchStrategy
 
 __all__ = [
-    "KNOWN_BUGS",
+    "ODD_SOURCES",
     "Accepted",
     "BadKey",
     "Generated",
@@ -103,13 +103,11 @@ LIMITS = GatewayLimits()  # what `parkwise gateway` runs with
 SHARDS = 4
 SEQ_BASE = 1_000_000  # valid traffic numbers from here: lower numbers are "too old" replays
 HORIZON_MS = 900_000  # the gateway's clock reads within [t0, t0 + this] for messages of t0
-KNOWN_BUGS = {
+ODD_SOURCES = {
     "reject_source": (
-        "gateway/service.py GatewayService._reject builds Reject(source=refusal.source or "
-        "key_source); pydantic refuses it when that source is not an Identifier (a payload "
-        "station or sensor of <= 64 characters outside [A-Za-z0-9_.:-], or a key chunk that "
-        "starts with _ . : - or is longer than 64): the message is counted as an internal "
-        "error and no Reject is published"
+        "a Reject names its source only when that is an Identifier: a payload station or "
+        "sensor outside [A-Za-z0-9_.:-], or a key chunk that starts with _ . : - or is "
+        "longer than 64, must still be refused with a Reject (naming the other source, or none)"
     ),
 }
 
@@ -157,7 +155,7 @@ class Hostile:
     payload: bytes
     expected: Reason
     derive: str = ""
-    known_bug: bool = False
+    odd_source: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -186,14 +184,14 @@ class Verdict:
     """What the gateway must do with a message: refuse it with ``reason``, or maybe accept it.
 
     ``reject_source`` is the source the gateway names in the ``Reject``; when it is no
-    identifier the ``Reject`` cannot be built (``KNOWN_BUGS["reject_source"]``).
+    identifier the ``Reject`` names another source or none (``ODD_SOURCES``).
     """
 
     reason: Reason | None
     reject_source: str | None = None
 
     @property
-    def known_bug(self) -> bool:
+    def odd_source(self) -> bool:
         return self.reason is not None and not is_identifier(self.reject_source)
 
 
@@ -693,7 +691,7 @@ def corpus(now_ms: int, sensors: Sequence[str]) -> list[Hostile]:
     for name, ident in _NASTY_IDS.items():
         rssi_items.append((S, f"schema:vehicle_{name}", obj(vehicle=ident)))
         rssi_items.append((S, f"schema:sensor_{name}", obj(readings=one(ident, -60.0))))
-        # a bad station or sensor id: the Reject names it as its source (KNOWN_BUGS)
+        # a bad station or sensor id: the Reject names it as its source (ODD_SOURCES)
         rssi_items.append((S, f"schema:station_{name}", obj(station=ident)))
         occ_items.append((S, f"schema:occupancy_sensor_{name}", const(_dumps(occ(ident)))))
     for name, ts in {
@@ -722,7 +720,7 @@ def corpus(now_ms: int, sensors: Sequence[str]) -> list[Hostile]:
     for u in ("S99", "S00", "S21", "s01", "S1", "S001", "sensor:S01"):
         rssi_items.append((US, f"unknown_sensor:{u}", obj(readings=one(u, -60.0))))
         keyed.append((US, f"unknown_sensor:occupancy_{u}", const(_dumps(occ(u))), "occupancy", u))
-    # valid key chunks that are no identifiers (KNOWN_BUGS: no Reject can name them)
+    # valid key chunks that are no identifiers (ODD_SOURCES: no Reject can name them)
     for name, chunk in {
         "-dash": "-hc-key",
         "_underscore": "_hc-key",
@@ -903,6 +901,14 @@ _NASTY_CHARS = (
 )  # fmt: skip
 
 
+# names and ids of the contracts and the site, for keys and strings
+_WORDS = (
+    "v", "station", "vehicle", "seq", "ts_ms", "readings", "sensor", "rssi_dbm", "occupied",
+    "battery_v", "kind", "reason", "__proto__", "constructor", "parkwise", SITE_ID, "S01",
+    "S20", "S99", "obu-0", "car-0", "", "1", "true", "null",
+)  # fmt: skip
+
+
 def _float_literal(x: float) -> str:
     if math.isnan(x):
         return "NaN"
@@ -915,17 +921,20 @@ def _strategy() -> SearchStrategy[Recipe]:
     """Every family of mutation, as one Hypothesis strategy of recipes."""
     from hypothesis import strategies as st
 
+    words = st.sampled_from(_WORDS)
     leaves = st.one_of(
         st.none(),
         st.booleans(),
         st.integers(min_value=-(2**63), max_value=2**64 - 1),
         st.floats(allow_nan=False, allow_infinity=False),
         st.text(max_size=24),
+        words,
     )
     json_values = st.recursive(
         leaves,
         lambda inner: (
-            st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4)
+            st.lists(inner, max_size=4)
+            | st.dictionaries(st.text(max_size=8) | words, inner, max_size=4)
         ),
         max_leaves=8,
     )
@@ -961,7 +970,7 @@ def _strategy() -> SearchStrategy[Recipe]:
             st.builds(_Mutation, k, st.just("replace"), fields, json_values),
             st.builds(_Mutation, k, st.just("literal"), numeric, numbers),
             st.builds(_Mutation, k, st.just("drop"), fields),
-            st.builds(_Mutation, k, st.just("extra"), st.text(max_size=12), json_values),
+            st.builds(_Mutation, k, st.just("extra"), st.text(max_size=12) | words, json_values),
             st.builds(_Mutation, k, st.just("replace"), ids, nasty_ids),
             st.builds(_Mutation, k, st.just("truncate"), n=st.integers(0, 10_000)),
             st.builds(
@@ -1039,32 +1048,68 @@ def _strategy() -> SearchStrategy[Recipe]:
     return st.one_of(of("rssi"), of("occupancy"))
 
 
+_PER_EXAMPLE = 8
+
+
+@contextlib.contextmanager
+def _without_local_constants() -> Iterator[None]:
+    """Draw without the literals Hypothesis collects from the project's loaded modules.
+
+    Hypothesis (6.13x and later) mixes the string and number constants of every local
+    module loaded at the time into its draws, so the same seed would give other messages
+    under pytest, ``parkwise bench`` and ``python -m`` (which load other modules). The
+    hook is private: where it is missing, nothing is changed.
+    """
+    try:
+        from hypothesis.internal.conjecture import providers
+    except ImportError:  # pragma: no cover - another Hypothesis layout
+        yield
+        return
+    make = getattr(providers, "Constants", None)
+    cache = getattr(getattr(providers, "CONSTANTS_CACHE", None), "cache", None)
+    if not hasattr(providers, "_get_local_constants") or make is None or cache is None:
+        yield  # pragma: no cover
+        return
+    empty = make()
+    cache.clear()  # constants chosen before, with or without local ones
+    try:
+        with mock.patch.object(providers, "_get_local_constants", lambda: empty):
+            yield
+    finally:
+        cache.clear()
+
+
 def _collect(strategy: SearchStrategy[Recipe], n: int, seed: int) -> list[Recipe]:
-    """``n`` draws (or a few fewer) of ``strategy``, the same ones for the same seed."""
+    """About ``n`` draws of ``strategy``, the same ones for the same seed.
+
+    Drawn 8 to an example: Hypothesis spends most of its time per example, not per draw.
+    """
     from hypothesis import HealthCheck, Phase, given, settings
     from hypothesis import seed as hypothesis_seed
+    from hypothesis import strategies as st
 
     drawn: list[Recipe] = []
 
     @hypothesis_seed(seed)
     @settings(
-        max_examples=n,
+        max_examples=max(1, math.ceil(n / _PER_EXAMPLE)),
         database=None,
         phases=[Phase.generate],
         deadline=None,
         suppress_health_check=list(HealthCheck),
         print_blob=False,
     )
-    @given(strategy)
-    def draw(recipe: Recipe) -> None:
-        drawn.append(recipe)
+    @given(st.lists(strategy, min_size=_PER_EXAMPLE, max_size=_PER_EXAMPLE))
+    def draw(recipes: list[Recipe]) -> None:
+        drawn.extend(recipes)
 
-    draw()
+    with _without_local_constants():
+        draw()
     return drawn
 
 
 def hypothesis_items(
-    n: int, seed: int, now_ms: int, sensors: Sequence[str], *, include_known_bugs: bool = True
+    n: int, seed: int, now_ms: int, sensors: Sequence[str], *, include_odd_sources: bool = True
 ) -> tuple[list[Hostile], Counter[str]]:
     """``n`` Hypothesis-generated bad messages, each classified; and how many were discarded."""
     if list(sensors) != _SENSORS:
@@ -1086,13 +1131,13 @@ def hypothesis_items(
             verdict = classify(kind, source, payload, now_ms, known)
             if verdict.reason is None:
                 discarded["could_be_valid"] += 1
-            elif verdict.known_bug and not include_known_bugs:
-                discarded["known_bug"] += 1
+            elif verdict.odd_source and not include_odd_sources:
+                discarded["odd_source"] += 1
             else:
                 name = f"hypothesis:{getattr(recipe, 'how', type(recipe).__name__)}"
                 out.append(
                     Hostile(
-                        name, kind, source, payload, verdict.reason, known_bug=verdict.known_bug
+                        name, kind, source, payload, verdict.reason, odd_source=verdict.odd_source
                     )
                 )
                 if len(out) == n:
@@ -1112,7 +1157,7 @@ class Generated:
 
 
 def generate(
-    n_bad: int, seed: int, now_ms: int, sensors: Sequence[str], *, include_known_bugs: bool = True
+    n_bad: int, seed: int, now_ms: int, sensors: Sequence[str], *, include_odd_sources: bool = True
 ) -> Generated:
     """The corpus, more duplicates and replays, and Hypothesis items: ``n_bad``, shuffled.
 
@@ -1128,9 +1173,9 @@ def generate(
         if not item.derive:
             verdict = classify(item.kind, item.source, item.payload, now_ms, known)
             assert verdict.reason == item.expected, (item.name, verdict, item.payload[:200])
-            item = replace(item, known_bug=verdict.known_bug)
-            if item.known_bug and not include_known_bugs:
-                discarded["known_bug"] += 1
+            item = replace(item, odd_source=verdict.odd_source)
+            if item.odd_source and not include_odd_sources:
+                discarded["odd_source"] += 1
                 continue
         items.append(item)
     rng.shuffle(items)
@@ -1140,7 +1185,7 @@ def generate(
         how, kind = rng.choice(hows), rng.choice(KINDS)
         items.append(Hostile(f"{how}:{kind}", kind, "", b"", _DERIVED[how], derive=how))
     more, dropped = hypothesis_items(
-        n_bad - len(items), seed, now_ms, sensors, include_known_bugs=include_known_bugs
+        n_bad - len(items), seed, now_ms, sensors, include_odd_sources=include_odd_sources
     )
     discarded.update(dropped)
     items += more
@@ -1231,6 +1276,8 @@ async def _storm(
 ) -> _Outcome:
     import zenoh
 
+    from services.bus.zenoh_bus import ZenohBus
+
     keys = SiteKeys(SITE_ID)
     n_bad = len(gen.bad)
     storm_s = n_bad / bad_rate_hz
@@ -1244,9 +1291,7 @@ async def _storm(
     events.sort()
 
     observer = await ZenohBus.open(BusSettings(connect=[endpoint]))
-    field_session: Any = await asyncio.to_thread(
-        zenoh.open, BusSettings(connect=[endpoint]).to_zenoh_config()
-    )
+    field_session: Any = None  # the field: a plain client session, any key it likes
     block = zenoh.CongestionControl.BLOCK
     sent_bad: list[Hostile] = []
     sent_valid: list[Accepted] = []
@@ -1260,6 +1305,9 @@ async def _storm(
         sent_valid.append(acc)
 
     try:
+        field_session = await asyncio.to_thread(
+            zenoh.open, BusSettings(connect=[endpoint]).to_zenoh_config()
+        )
         rejects: Subscription[Sample] = observer.subscribe(
             keys.rejects(), queue_size=10 * n_bad + 10_000
         )
@@ -1356,7 +1404,8 @@ async def _storm(
             storm,
         )
     finally:
-        await asyncio.to_thread(field_session.close)
+        if field_session is not None:
+            await asyncio.to_thread(field_session.close)
         await observer.close()
 
 
@@ -1430,7 +1479,7 @@ def run_hostile(
     seed: int = 0,
     *,
     bad_rate_hz: float = 1_000.0,
-    include_known_bugs: bool = True,
+    include_odd_sources: bool = True,
     settle_s: float = 5.0,
     console: Console | None = None,
 ) -> dict[str, Any]:
@@ -1439,11 +1488,13 @@ def run_hostile(
     ``rate_hz`` valid reports a second (two RSSI for one occupancy) for as long as the
     ``n_bad`` bad messages take at ``bad_rate_hz``, plus the valid edge cases.
     """
+    if n_bad / bad_rate_hz > HORIZON_MS / 1000 - 300:
+        raise ValueError("the storm would outlast the clock horizon of the classification")
     console = console or Console()
     t_start = time.perf_counter()
     sensors = [s.id for s in load_site(SITE_PATH).sensors]
     now_ms = _wall_ms()
-    gen = generate(n_bad, seed, now_ms, sensors, include_known_bugs=include_known_bugs)
+    gen = generate(n_bad, seed, now_ms, sensors, include_odd_sources=include_odd_sources)
     rng = random.Random(seed + 1)
     traffic = ValidTraffic(sensors, random.Random(seed + 2))
     endpoint = _free_endpoint()
@@ -1516,8 +1567,8 @@ def run_hostile(
         "gateway_internal_errors": stats.get("internal_errors", 0),
         "gateway_dropped_queue_full": stats.get("dropped_queue_full", 0),
         "observer_dropped": out.observer_dropped,
-        "include_known_bugs": include_known_bugs,
-        "known_bug_sent": sum(i.known_bug for i in out.sent_bad),
+        "include_odd_sources": include_odd_sources,
+        "odd_source_sent": sum(i.odd_source for i in out.sent_bad),
         "discarded": dict(gen.discarded),
         "origins": dict(Counter(i.name.split(":")[0] for i in out.sent_bad).most_common()),
         "generation_s": round(gen.seconds, 2),
@@ -1573,8 +1624,8 @@ def _print_table(f: dict[str, Any], console: Console) -> None:
         "gateway_internal_errors",
         "gateway_dropped_queue_full",
         "observer_dropped",
-        "include_known_bugs",
-        "known_bug_sent",
+        "include_odd_sources",
+        "odd_source_sent",
         "discarded",
         "generation_s",
         "storm_s",
@@ -1609,11 +1660,11 @@ def register(bench_app: typer.Typer) -> None:
         seed: Annotated[int, typer.Option(help="Random seed (corpus order, Hypothesis)")] = 0,
         rate: Annotated[float, typer.Option(min=1.0, help="Valid reports per second")] = 300.0,
         bad_rate: Annotated[float, typer.Option(min=1.0, help="Bad messages per second")] = 1_000.0,
-        known_bugs: Annotated[
+        odd_sources: Annotated[
             bool,
             typer.Option(
-                "--known-bugs/--no-known-bugs",
-                help="Send the messages that hit known gateway bugs (KNOWN_BUGS) too",
+                "--odd-sources/--no-odd-sources",
+                help="Send the messages whose source is no identifier (ODD_SOURCES) too",
             ),
         ] = True,
     ) -> None:
@@ -1623,7 +1674,7 @@ def register(bench_app: typer.Typer) -> None:
             rate_hz=rate,
             seed=seed,
             bad_rate_hz=bad_rate,
-            include_known_bugs=known_bugs,
+            include_odd_sources=odd_sources,
             console=Console(),
         )
         sys.stdout.write(orjson.dumps(summary(figures)).decode() + "\n")

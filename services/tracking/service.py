@@ -20,7 +20,9 @@ import time
 from collections import Counter
 from collections.abc import Callable, Sequence
 
-from services.bus import Bus, Sample, Token
+import orjson
+
+from services.bus import Bus, Query, Sample, Token
 from services.tracking.tracker import Tracker, TrackerConfig
 from shared.contracts import ContractError, RssiReport, decode, encode
 from shared.keys import SiteKeys
@@ -101,12 +103,29 @@ class TrackingService:
             await self.bus.publish(self.keys.track(est.vehicle), encode(est))
             self.counters["coasting_estimates"] += 1
 
+    def stats(self) -> dict[str, object]:
+        """What this instance did since it started: tracks, measurements, estimates, drops."""
+        return {
+            "instance": self.instance,
+            "shards": list(self.shards),
+            "tracks": len(self.tracker.lifecycle.tracks),
+            **dict(self.counters),
+            **dict(self.tracker.counters),
+        }
+
+    async def on_stats(self, query: Query) -> bytes:
+        """``.../query/state/tracking/<instance>``: ``stats()`` as JSON."""
+        return orjson.dumps([self.stats()])
+
     async def run(self) -> None:
         """Serve until cancelled."""
         subs = [self.bus.subscribe(self.keys.shard_measurements(s)) for s in self.shards]
         self._tokens = [
             self.bus.declare_token(self.keys.alive("tracking", f"shard-{s}")) for s in self.shards
         ]
+        stats = self.bus.declare_queryable(
+            self.keys.state("tracking", self.instance), self.on_stats
+        )
         queue: asyncio.Queue[Sample] = asyncio.Queue()
 
         async def pump(sub: object) -> None:
@@ -146,17 +165,11 @@ class TrackingService:
                     self.counters["internal_errors"] += 1
                     log.exception("tracking tick failed")
         finally:
-            log.info(
-                "final stats",
-                extra={
-                    "tracks": len(self.tracker.lifecycle.tracks),
-                    **dict(self.counters),
-                    **dict(self.tracker.counters),
-                },
-            )
+            log.info("final stats", extra=self.stats())
             for t in pumps:
                 t.cancel()
             for s in subs:
                 s.close()
             for tok in self._tokens:
                 tok.close()
+            stats.close()

@@ -6,6 +6,7 @@ import asyncio
 from pathlib import Path
 
 import numpy as np
+import orjson
 import pytest
 
 from services.bench.accuracy import field_data
@@ -57,7 +58,13 @@ def test_tracks_its_shard_only_and_publishes_estimates(site: Site) -> None:
             decode(TrackEstimate, (await asyncio.wait_for(tracks.recv(), 2)).payload)
             for _ in range(sent)
         ]
+        (stats,) = orjson.loads(
+            (await watcher.query(keys.state("tracking", "tracking")))[0].unwrap()
+        )
         task.cancel()
+        assert (
+            stats["estimates"] == sent and stats["shards"] == [1] and stats["tracks"] == len(mine)
+        )
         assert {e.vehicle for e in got} == mine
         last = {e.vehicle: e for e in got}
         for v, e in last.items():

@@ -1,0 +1,238 @@
+"""``parkwise bench e2e``: the whole platform, thousands of vehicles at 1 Hz, report to screen.
+
+Router, gateway, two tracking shards, parking and the API each run as their own process on
+a generated city grid (2,000 spots). The bench process is the field: ``vehicles``
+simulated vehicles (the simulator's trajectories and radio channel, computed before the
+clock starts), each reporting once a second, spread evenly over the second, every report
+stamped with the wall clock at its publish; and spot sensors changing state (a mean dwell
+of five minutes a spot). A second process is an operator's WebSocket client on every
+vehicle's estimates: the latency of a report is the time from its publish to its position
+arriving there.
+
+Lost: reports published that never arrived as a position, less those the tracker accounted
+for without an estimate (no position fix from the readings, a report older than its track);
+the figures of each stage (gateway accepted, tracking measurements and estimates, frames
+delivered) are printed so that a loss can be placed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import orjson
+from rich.console import Console
+from rich.table import Table
+
+from services.bench.api import _free_port, _pct, _wait_ready
+from services.bus import BusSettings
+from services.bus.zenoh_bus import ZenohBus
+from services.launcher import Platform, ServiceSpec
+from shared.keys import SiteKeys
+from shared.site import Site, load_site
+
+__all__ = ["run"]
+
+
+def _schedule(
+    site: Site, vehicles: int, duration_s: float, seed: int
+) -> list[list[dict[str, Any]]]:
+    """Per second of the run, every vehicle's RSSI report (payload objects, ts set at send)."""
+    from services.simulator.scenario import random_scenario, simulate_payloads
+
+    scen = random_scenario(site, vehicles, duration_s + 2.0, seed, stagger_s=1.0)
+    per_s: list[list[dict[str, Any]]] = [[] for _ in range(int(duration_s) + 3)]
+    for t_ms, kind, payload in simulate_payloads(scen):
+        if kind == "rssi":
+            per_s[min(int(t_ms // 1000), len(per_s) - 1)].append(payload)
+    return [s for s in per_s if s][: int(duration_s)]
+
+
+def run(
+    vehicles: int = 5000,
+    duration_s: float = 30.0,
+    spots: int = 2000,
+    shards: int = 2,
+    seed: int = 0,
+    console: Console | None = None,
+) -> dict[str, Any]:
+    from services.sites.grid import generate_grid_for_spots, write_site
+
+    console = console or Console(stderr=True)
+    tmp = Path(tempfile.mkdtemp(prefix="parkwise-bench-e2e-"))
+    site_path = write_site(generate_grid_for_spots(spots, seed=7), tmp / "grid.geojson")
+    site = load_site(site_path)
+    console.print(f"simulating {vehicles} vehicles for {duration_s:.0f} s ...")
+    t0 = time.perf_counter()
+    schedule = _schedule(site, vehicles, duration_s, seed)
+    console.print(f"  {sum(map(len, schedule))} reports in {time.perf_counter() - t0:.1f} s")
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    port = _free_port()
+    url = f"http://127.0.0.1:{port}"
+    specs = [
+        ServiceSpec("router", ("router", "--listen", endpoint)),
+        ServiceSpec("gateway", ("gateway", str(site_path), "--shards", str(shards))),
+        *(
+            ServiceSpec(
+                f"tracking-{k}",
+                ("tracking", str(site_path), "--shard", str(k), "--shards", str(shards)),
+            )
+            for k in range(shards)
+        ),
+        ServiceSpec("parking", ("parking", str(site_path))),
+        ServiceSpec("api", ("api", "--site", str(site_path), "--port", str(port))),
+    ]
+    log = (tmp / "platform.log").open("w")
+    platform = Platform(
+        specs,
+        endpoint,
+        console=Console(file=log, width=200),
+        env={"DATABASE_URL": f"sqlite:///{tmp / 'parking.db'}"},
+    )
+    platform.start()
+    try:
+        _wait_ready(url)
+        result = asyncio.run(_bench(site, endpoint, url, schedule, shards, console))
+    finally:
+        platform.stop()
+        log.close()
+    result["vehicles"] = vehicles
+    return result
+
+
+async def _bench(
+    site: Site,
+    endpoint: str,
+    url: str,
+    schedule: list[list[dict[str, Any]]],
+    shards: int,
+    console: Console,
+) -> dict[str, Any]:
+    keys = SiteKeys(site.id)
+    async with httpx.AsyncClient(base_url=url) as http:
+        r = await http.post(
+            "/api/v1/auth/token", data={"username": "operator", "password": "parkwise"}
+        )
+        r.raise_for_status()
+        token = r.json()["access_token"]
+    duration = len(schedule)
+    sink = await asyncio.create_subprocess_exec(
+        sys.executable,
+        "-m",
+        "services.bench.api_load",
+        "sink",
+        "--url",
+        url,
+        "--token",
+        token,
+        "--duration",
+        str(duration + 12),
+        stdout=asyncio.subprocess.PIPE,
+        env={**os.environ},
+    )
+    assert sink.stdout is not None
+    await asyncio.wait_for(sink.stdout.readline(), 60)
+    bus = await ZenohBus.open(BusSettings(connect=[endpoint]))
+    rng = np.random.default_rng(5)
+    sensors = [s.id for s in site.sensors]
+    occupied = {s: bool(rng.random() < 0.6) for s in sensors}
+    seq = dict.fromkeys(sensors, 0)
+    sent_rssi = sent_occ = 0
+    late_s = 0.0
+    try:
+        assert await bus.wait_for_subscribers(keys.rssi_report("probe"), timeout_s=20)
+
+        async def spot(sensor: str) -> None:
+            nonlocal sent_occ
+            seq[sensor] += 1
+            msg = {
+                "v": 1,
+                "sensor": sensor,
+                "seq": seq[sensor],
+                "ts_ms": time.time_ns() // 1_000_000,
+                "occupied": occupied[sensor],
+                "battery_v": 3.0,
+            }
+            await bus.publish(keys.occupancy_report(sensor), orjson.dumps(msg))
+            sent_occ += 1
+
+        for s in sensors:
+            await spot(s)
+        await asyncio.sleep(2.0)
+        console.print(f"feeding {len(schedule[0])} reports a second for {duration} s ...")
+        start = time.monotonic()
+        changes_per_s = len(sensors) / 300.0
+        for k, second in enumerate(schedule):
+            n = len(second)
+            for i, payload in enumerate(second):
+                at = start + k + i / n
+                delay = at - time.monotonic()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+                else:
+                    late_s = max(late_s, -delay)
+                payload["ts_ms"] = time.time_ns() // 1_000_000
+                await bus.publish(keys.rssi_report(payload["station"]), orjson.dumps(payload))
+                sent_rssi += 1
+            for _ in range(rng.poisson(changes_per_s)):
+                sensor = sensors[int(rng.integers(len(sensors)))]
+                occupied[sensor] = not occupied[sensor]
+                await spot(sensor)
+        feed_s = time.monotonic() - start
+        await asyncio.sleep(3.0)  # the tail
+        gw = orjson.loads((await bus.query(keys.state("rejects")))[0].payload)[0]
+        replies = await bus.query(keys.state("tracking") + "/**")
+        tracking = [orjson.loads(r.payload)[0] for r in replies if r.ok]
+    finally:
+        await bus.close()
+    out, _ = await sink.communicate()
+    got = orjson.loads(out.splitlines()[-1])
+    delays = got["delays_ms"]
+    t = {
+        k: sum(int(x.get(k, 0)) for x in tracking)
+        for k in ("measurements", "estimates", "no_fix", "no_road_fix", "out_of_order", "reports")
+    }
+    unaccounted = sent_rssi - got["delivered"] - t["no_fix"] - t["out_of_order"]
+    result = {
+        "bench": "e2e",
+        "vehicles": 0,
+        "reports": sent_rssi,
+        "occupancy_reports": sent_occ,
+        "feed_s": round(feed_s, 2),
+        "feeder_max_late_ms": round(late_s * 1000, 1),
+        "gateway_accepted": gw["accepted_rssi"],
+        "gateway_refused": gw["refused"],
+        "tracking_measurements": t["measurements"],
+        "tracking_estimates": t["estimates"],
+        "no_fix": t["no_fix"],
+        "out_of_order": t["out_of_order"],
+        "delivered": got["delivered"],
+        "ws_dropped": got["dropped"],
+        "p50_ms": round(_pct(delays, 50), 1),
+        "p99_ms": round(_pct(delays, 99), 1),
+        "max_ms": round(max(delays), 1) if delays else None,
+        "lost": max(unaccounted, 0),
+    }
+    table = Table(title="parkwise bench e2e")
+    table.add_column("stage")
+    table.add_column("messages", justify="right")
+    table.add_row("reports published", str(sent_rssi))
+    table.add_row("gateway accepted", str(gw["accepted_rssi"]))
+    table.add_row("tracking measurements", str(t["measurements"]))
+    table.add_row("tracking estimates", str(t["estimates"]))
+    table.add_row("  no fix / out of order", f"{t['no_fix']} / {t['out_of_order']}")
+    table.add_row("positions on the WebSocket", str(got["delivered"]))
+    table.add_row("lost", str(result["lost"]))
+    console.print(table)
+    console.print(
+        f"report -> WebSocket latency: p50 {result['p50_ms']} ms, p99 {result['p99_ms']} ms, "
+        f"max {result['max_ms']} ms; feeder at most {result['feeder_max_late_ms']} ms late"
+    )
+    return result
