@@ -21,7 +21,6 @@ road's tangent and normal. The tracker is pushed batches: ``step(reports) -> est
 
 from __future__ import annotations
 
-import math
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -42,6 +41,7 @@ from services.tracking.localization import (
     strongest_k,
     wapm_fix,
 )
+from services.tracking.localization.sparse import Readings
 from shared.contracts import RssiReport, TrackEstimate
 from shared.site import Channel, Site
 
@@ -230,25 +230,26 @@ class Tracker:
 
     # -- positioning ---------------------------------------------------------------------
 
+    def readings(self, reports: Sequence[RssiReport]) -> Readings:
+        """The heard readings of each report (sparse: a city has thousands of sensors)."""
+        index = self.site.sensor_index
+        counts = [len(r.readings) for r in reports]
+        total = sum(counts)
+        cols = np.fromiter(
+            (index.get(x.sensor, -1) for r in reports for x in r.readings), np.intp, total
+        )
+        values = np.fromiter((x.rssi_dbm for r in reports for x in r.readings), float, total)
+        unknown = int(np.count_nonzero(cols < 0))
+        if unknown:
+            self.counters["unknown_sensor_readings"] += unknown
+        return Readings.from_flat(counts, cols, values, len(index))
+
     def rssi_matrix(self, reports: Sequence[RssiReport]) -> FloatArray:
         """``(k, n_sensors)`` RSSI in dBm, NaN where a sensor was not heard."""
-        index = self.site.sensor_index
-        out = np.full((len(reports), len(index)), np.nan)
-        for row, report in enumerate(reports):
-            for reading in report.readings:
-                col = index.get(reading.sensor)
-                if col is None:
-                    self.counters["unknown_sensor_readings"] += 1
-                    continue
-                if math.isfinite(reading.rssi_dbm):
-                    prev = out[row, col]
-                    out[row, col] = (
-                        reading.rssi_dbm if np.isnan(prev) else max(prev, reading.rssi_dbm)
-                    )
-        return out
+        return self.readings(reports).dense()
 
-    def fixes(self, rssi: FloatArray) -> FixBatch:
-        """Position every row of ``rssi`` and apply the road constraint."""
+    def fixes(self, rssi: FloatArray | Readings) -> FixBatch:
+        """Position every report (dense ``(k, n)`` or sparse) and apply the road constraint."""
         cfg = self.config
         ch = self.channel
         anchors = self.site.sensor_xy
@@ -264,7 +265,12 @@ class Tracker:
             f = wapm_fix(rssi, anchors, weights="study")
         else:
             f = range_multilateration(
-                rssi, anchors, self._p0, ch.gamma, max(ch.shadowing_db, 1.0), ch.antenna_height_m
+                rssi.dense() if isinstance(rssi, Readings) else rssi,
+                anchors,
+                self._p0,
+                ch.gamma,
+                max(ch.shadowing_db, 1.0),
+                ch.antenna_height_m,
             )
         k = len(rssi)
         xy = np.array(f.xy, dtype=float)
@@ -287,7 +293,7 @@ class Tracker:
         if cfg.road == "road-ml" and np.any(near):
             sel = np.flatnonzero(near)
             r = road_ml_fix(
-                rssi[sel],
+                rssi.take(sel) if isinstance(rssi, Readings) else rssi[sel],
                 anchors,
                 self._p0,
                 ch.gamma,
@@ -372,7 +378,7 @@ class Tracker:
                 kinds.append(a)
         if not admitted:
             return results
-        fx = self.fixes(self.rssi_matrix([reports[i] for i in admitted]))
+        fx = self.fixes(self.readings([reports[i] for i in admitted]))
         self.counters["reports"] += len(admitted)
         new_rows: list[int] = []
         cont_rows: list[int] = []

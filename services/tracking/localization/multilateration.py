@@ -84,6 +84,7 @@ from services.tracking.localization.ranging import (
     horizontal_range,
     log_range_sigma,
 )
+from services.tracking.localization.sparse import Readings
 from services.tracking.localization.wapm import (
     BoolArray,
     Fixes,
@@ -131,8 +132,10 @@ class _Heard:
         )
 
 
-def _compact(rssi: npt.ArrayLike, anchors: npt.ArrayLike, p0: npt.ArrayLike) -> _Heard:
+def _compact(rssi: npt.ArrayLike | Readings, anchors: npt.ArrayLike, p0: npt.ArrayLike) -> _Heard:
     """Compact a batch to its heard readings (``_Heard``), validating shapes."""
+    if isinstance(rssi, Readings):
+        return _from_readings(rssi, anchors, p0)
     r = np.asarray(rssi, dtype=float)
     if r.ndim == 1:
         r = r[None, :]
@@ -159,6 +162,23 @@ def _compact(rssi: npt.ArrayLike, anchors: npt.ArrayLike, p0: npt.ArrayLike) -> 
         r0=np.ascontiguousarray(np.where(mask, r0, 0.0)),
         w=np.ascontiguousarray(mask, dtype=float),
         n_used=n_used,
+    )
+
+
+def _from_readings(rd: Readings, anchors: npt.ArrayLike, p0: npt.ArrayLike) -> _Heard:
+    """``_Heard`` straight from sparse readings: O(readings), whatever the sensor count."""
+    a = np.asarray(anchors, dtype=float)
+    if a.shape != (rd.n_sensors, 2):
+        raise ValueError(f"anchors ({rd.n_sensors}, 2) expected, got {a.shape}")
+    p = np.broadcast_to(np.asarray(p0, dtype=float), (rd.n_sensors,))
+    heard = rd.heard.T
+    col = np.maximum(rd.idx.T, 0)
+    return _Heard(
+        ax=np.ascontiguousarray(np.where(heard, a[col, 0], 0.0)),
+        ay=np.ascontiguousarray(np.where(heard, a[col, 1], 0.0)),
+        r0=np.ascontiguousarray(np.where(heard, rd.rssi.T - p[col], 0.0)),
+        w=np.ascontiguousarray(heard, dtype=float),
+        n_used=heard.sum(axis=0).astype(np.intp),
     )
 
 
@@ -316,7 +336,7 @@ def _start_xy(hd: _Heard, k: int) -> FloatArray:
 
 
 def ml_fix(
-    rssi: npt.ArrayLike,
+    rssi: npt.ArrayLike | Readings,
     anchors: npt.ArrayLike,
     p0: npt.ArrayLike,
     gamma: float,
@@ -366,7 +386,13 @@ def ml_fix(
     bad = ~well
     if np.any(bad):
         if fallback == "wapm":
-            start = wapm_fix(np.asarray(rssi, dtype=float).reshape(n, hd_cols)[bad], anchors)
+            rows = np.flatnonzero(bad)
+            sub = (
+                rssi.take(rows)
+                if isinstance(rssi, Readings)
+                else np.asarray(rssi, dtype=float).reshape(n, hd_cols)[rows]
+            )
+            start = wapm_fix(sub, anchors)
             xy[bad] = start.xy
             cov[bad] = start.cov
             ok[bad] = start.ok
@@ -567,7 +593,7 @@ def _segment_brackets(
 
 
 def road_ml_fix(
-    rssi: npt.ArrayLike,
+    rssi: npt.ArrayLike | Readings,
     anchors: npt.ArrayLike,
     p0: npt.ArrayLike,
     gamma: float,

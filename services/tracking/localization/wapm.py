@@ -42,12 +42,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, overload
 
 import numpy as np
 import numpy.typing as npt
 
 from services.tracking.localization.ranging import FloatArray
+from services.tracking.localization.sparse import Readings
 
 __all__ = [
     "BoolArray",
@@ -106,8 +107,14 @@ def _as_batch(rssi: npt.ArrayLike, anchors: npt.ArrayLike) -> tuple[FloatArray, 
     return r, a
 
 
-def strongest_k(rssi: npt.ArrayLike, k: int) -> FloatArray:
+@overload
+def strongest_k(rssi: Readings, k: int) -> Readings: ...
+@overload
+def strongest_k(rssi: npt.ArrayLike, k: int) -> FloatArray: ...
+def strongest_k(rssi: npt.ArrayLike | Readings, k: int) -> FloatArray | Readings:
     """Copy of ``rssi`` (N, n) keeping only the ``k`` strongest heard readings per row."""
+    if isinstance(rssi, Readings):
+        return rssi.strongest(k)
     r = np.array(rssi, dtype=float, ndmin=2)
     if k < 1:
         raise ValueError("strongest_k: k must be >= 1")
@@ -131,7 +138,7 @@ def linear_wapm_xy(rssi: FloatArray, anchors: FloatArray, k: int | None = None) 
 
 
 def wapm_fix(
-    rssi: npt.ArrayLike,
+    rssi: npt.ArrayLike | Readings,
     anchors: npt.ArrayLike,
     weights: WapmWeights = "linear",
     k: int | None = None,
@@ -140,6 +147,8 @@ def wapm_fix(
     floor_m: float = 2.0,
 ) -> Fixes:
     """WAPM fixes of a batch ``rssi`` (N, n) over anchors (n, 2), optionally strongest-k."""
+    if isinstance(rssi, Readings):
+        return _wapm_sparse(rssi, anchors, weights, k, sigma_db, floor_m)
     r, a = _as_batch(rssi, anchors)
     if k is not None:
         r = strongest_k(r, k)
@@ -166,6 +175,53 @@ def wapm_fix(
     dy = a[None, :, 1] - xy[:, 1, None]
     b2 = sigma_db**2 * beta * beta
     cov = np.empty((r.shape[0], 2, 2))
+    cov[:, 0, 0] = np.einsum("ni,ni,ni->n", b2, dx, dx) + floor_m**2
+    cov[:, 1, 1] = np.einsum("ni,ni,ni->n", b2, dy, dy) + floor_m**2
+    cov[:, 0, 1] = cov[:, 1, 0] = np.einsum("ni,ni,ni->n", b2, dx, dy)
+    xy[~ok] = np.nan
+    cov[~ok] = np.nan
+    return Fixes(xy=xy, cov=cov, ok=ok, n_used=n_used)
+
+
+def _wapm_sparse(
+    rd: Readings,
+    anchors: npt.ArrayLike,
+    weights: WapmWeights,
+    k: int | None,
+    sigma_db: float,
+    floor_m: float,
+) -> Fixes:
+    """``wapm_fix`` on sparse readings: the same weights over each report's heard slots."""
+    a = np.asarray(anchors, dtype=float)
+    if a.shape != (rd.n_sensors, 2):
+        raise ValueError(f"anchors ({rd.n_sensors}, 2) expected, got {a.shape}")
+    if k is not None:
+        rd = rd.strongest(k)
+    heard = rd.heard
+    r = rd.rssi
+    n_used = heard.sum(axis=1).astype(np.intp)
+    ok = n_used > 0
+    if weights == "linear":
+        top = np.max(np.where(heard, r, -np.inf), axis=1, keepdims=True)
+        top = np.where(np.isfinite(top), top, 0.0)
+        raw = np.exp(np.where(heard, r - top, -np.inf) * _LN10_10)
+        total = raw.sum(axis=1, keepdims=True)
+        alpha = raw / np.where(total > 0, total, 1.0)
+        beta = alpha * _LN10_10
+    elif weights == "study":
+        rz = np.where(heard, r, 0.0)
+        total = rz.sum(axis=1, keepdims=True)
+        safe = np.where(total != 0, total, 1.0)
+        alpha = rz / safe
+        beta = np.where(heard, 1.0 / safe, 0.0)
+    else:
+        raise ValueError(f"wapm_fix: unknown weights {weights!r}")
+    g = rd.gather(a)  # (N, K, 2)
+    xy = np.einsum("nk,nkd->nd", alpha, g)
+    dx = np.where(heard, g[..., 0] - xy[:, 0, None], 0.0)
+    dy = np.where(heard, g[..., 1] - xy[:, 1, None], 0.0)
+    b2 = sigma_db**2 * beta * beta
+    cov = np.empty((len(rd), 2, 2))
     cov[:, 0, 0] = np.einsum("ni,ni,ni->n", b2, dx, dx) + floor_m**2
     cov[:, 1, 1] = np.einsum("ni,ni,ni->n", b2, dy, dy) + floor_m**2
     cov[:, 0, 1] = cov[:, 1, 0] = np.einsum("ni,ni,ni->n", b2, dx, dy)
