@@ -9,7 +9,8 @@ For every message under ``parkwise/<site>/field/**``:
   counted by reason. Nothing a field device sends can stop the loop: every message is
   handled on its own and an unexpected error is logged, counted and survived.
 
-It answers ``.../query/state/rejects`` with its counts since start (accepted, refused by
+It declares the liveliness token ``.../alive/gateway/<instance>`` and answers
+``.../query/state/rejects`` with its counts since start (accepted, refused by
 kind and reason) and the most recent refusals.
 """
 
@@ -59,6 +60,7 @@ class GatewayService:
         limits: GatewayLimits | None = None,
         clock_ms: Callable[[], int] = _wall_ms,
         queue_size: int = 200_000,
+        instance: str = "0",
     ) -> None:
         if shards < 1:
             raise ValueError("shards must be >= 1")
@@ -71,6 +73,7 @@ class GatewayService:
         self.counters: Counter[str] = self.validator.counters
         self._last_stats_ms = 0
         self.queue_size = queue_size
+        self.instance = instance
         self._sources: dict[str, str] = {}
         self._meas_keys: dict[str, str] = {}
         self._subscription: Any = None
@@ -178,6 +181,7 @@ class GatewayService:
     async def _serve(self) -> None:
         # a deep queue absorbs bursts of field traffic; what overflows it is counted
         with (
+            self.bus.declare_token(self.keys.alive("gateway", self.instance)),
             self.bus.declare_queryable(self.keys.state_queryable("rejects"), self.on_rejects),
             self.bus.subscribe(
                 self.keys.field_reports(), local=False, queue_size=self.queue_size

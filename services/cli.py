@@ -456,6 +456,36 @@ def api(
     )
 
 
+@app.command()
+def health(
+    service: Annotated[str, typer.Argument(help="gateway, tracking, parking or api")],
+    site: Annotated[str, typer.Option(help="Site id")] = "uab-campus",
+    timeout: Annotated[float, typer.Option(min=0.1, help="Seconds to wait")] = 5.0,
+    connect: ConnectOpt = None,
+) -> None:
+    """Exit 0 if an instance of SERVICE holds its liveliness token on the bus (healthchecks)."""
+    import asyncio
+
+    from shared.keys import SiteKeys
+
+    async def check() -> bool:
+        from services.bus.zenoh_bus import ZenohBus
+
+        async with await ZenohBus.open(_bus_settings(connect)) as bus:
+            watch = bus.watch_liveliness(SiteKeys(site).alive_watch(service))
+            try:
+                async with asyncio.timeout(timeout):
+                    while True:
+                        if (await watch.recv()).alive:
+                            return True
+            except TimeoutError:
+                return False
+
+    alive = asyncio.run(check())
+    err.print(f"{service}: {'alive' if alive else 'no live instance'}")
+    raise typer.Exit(0 if alive else 1)
+
+
 @app.command("hash-password")
 def hash_password(
     password: Annotated[str, typer.Option(prompt=True, hide_input=True, confirmation_prompt=True)],

@@ -231,3 +231,24 @@ def test_occupancy_in_zone_counts_and_guidance_out(platform: str) -> None:
             await bus.close()
 
     asyncio.run(scenario())
+
+
+def test_health_checks_see_each_live_service(platform: str) -> None:
+    exe = [sys.executable, "-m", "services.cli", "health"]
+    for service in ("gateway", "tracking", "parking"):
+        p = subprocess.run(
+            [*exe, service, "--connect", platform, "--timeout", "20"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            cwd=ROOT,
+        )
+        assert p.returncode == 0, (service, p.stderr)
+    p = subprocess.run(
+        [*exe, "api", "--connect", platform, "--timeout", "1"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+    )
+    assert p.returncode == 1 and "no live instance" in p.stderr  # no API in this platform
