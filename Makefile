@@ -3,7 +3,7 @@ PYTHON ?= python3.11
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
-CORE   := shared gateway services/bus services/parking services/tracking services/simulator services/sites services/runtime.py
+CORE   := shared gateway services/bus services/parking services/tracking services/simulator services/sites services/runtime.py services/replay services/zenoh_config.py services/api
 
 .PHONY: setup lint test test-fast run bench clean
 
@@ -13,7 +13,12 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[dev]'
 	@touch $(STAMP)
 
-setup: $(STAMP)
+setup: $(STAMP) var/traces/.stamp
+
+# the demo traces (uab-campus and a 2,000-spot grid), generated once, deterministically
+var/traces/.stamp: $(STAMP) services/replay/demo.py
+	$(PY) -m services.replay.demo
+	@touch $@
 
 lint: setup
 	$(VENV)/bin/ruff check .

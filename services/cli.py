@@ -510,8 +510,10 @@ def pairing_code(
 
 def _register_plugins() -> None:
     from services.bench.hostile import register as register_hostile_bench
+    from services.replay.commands import register as register_replay
 
     register_hostile_bench(bench_app)
+    register_replay(app)
 
 
 _register_plugins()

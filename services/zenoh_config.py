@@ -59,13 +59,16 @@ def load_router_config(
         config = zenoh.Config.from_file(str(source))
     except (zenoh.ZError, OSError) as exc:
         raise RouterConfigError(f"{source}: {exc}") from exc
-    if dictionary_file is None:
-        configured = _get(config, _DICTIONARY)
-        if isinstance(configured, str) and configured and not Path(configured).is_absolute():
-            dictionary_file = source.resolve().parent / configured
+    configured = _get(config, _DICTIONARY)
+    if dictionary_file is None and isinstance(configured, str) and configured:
+        dictionary_file = Path(configured)
+        if not dictionary_file.is_absolute():
+            dictionary_file = source.resolve().parent / dictionary_file
     if dictionary_file is not None:
         if not Path(dictionary_file).is_file():
-            raise RouterConfigError(f"no credentials file {dictionary_file}")
+            raise RouterConfigError(
+                f"no credentials file {dictionary_file}: give its path (--dictionary-file)"
+            )
         _insert(config, _DICTIONARY, str(dictionary_file))
     if listen is not None:
         _insert(config, "listen/endpoints", list(listen))

@@ -63,6 +63,7 @@ __all__ = [
     "parse_reject",
     "parse_rssi_report",
     "parse_selector",
+    "parse_sim_truth",
     "parse_spot",
     "parse_state_query",
     "parse_track",
@@ -430,6 +431,11 @@ def parse_reject(key: str) -> RejectKey:
 def parse_track(key: str) -> VehicleKey:
     """Take a track key back to ``(site, vehicle)``."""
     return VehicleKey(*_split(key, "track", ("track", None)))
+
+
+def parse_sim_truth(key: str) -> VehicleKey:
+    """Take a simulated ground-truth key back to ``(site, vehicle)``."""
+    return VehicleKey(*_split(key, "sim truth", ("sim", "truth", None)))
 
 
 def parse_spot(key: str) -> SpotKey:

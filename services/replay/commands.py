@@ -272,8 +272,8 @@ def replay_command(
     summary = _run_on_bus(_settings(connect), body)
     if summary.no_subscriber:
         err.print(
-            f"[yellow]no subscriber for {', '.join(summary.no_subscriber)} within {wait:g} s: "
-            "sent anyway[/]"
+            f"[yellow]no subscriber known for {', '.join(summary.no_subscriber)} before the "
+            "first record: sent anyway[/]"
         )
     rate = sum(summary.sent.values()) / summary.duration_s if summary.duration_s > 0 else 0.0
     err.print(

@@ -117,7 +117,7 @@ async def _sleep_or_stop(stop: asyncio.Event, seconds: float) -> None:
 
 
 async def _wait_for_subscribers(
-    bus: Bus, keys: dict[str, str], wait_s: float, summary: ReplaySummary
+    bus: Bus, keys: dict[str, str], wait_s: float, summary: ReplaySummary, stop: asyncio.Event
 ) -> None:
     deadline = time.monotonic() + wait_s
     field_kinds = [k for k in ("rssi", "occupancy") if k in keys]
@@ -125,7 +125,16 @@ async def _wait_for_subscribers(
         budget = max(0.0, deadline - time.monotonic())
         if kind == "truth" and field_kinds:
             budget = min(budget, TRUTH_GRACE_S)
-        if not await bus.wait_for_subscribers(keys[kind], timeout_s=budget):
+        waiting = asyncio.ensure_future(bus.wait_for_subscribers(keys[kind], timeout_s=budget))
+        stopping = asyncio.ensure_future(stop.wait())
+        await asyncio.wait({waiting, stopping}, return_when=asyncio.FIRST_COMPLETED)
+        stopping.cancel()
+        if not waiting.done():  # stopped while waiting: nothing will be sent
+            waiting.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await waiting
+            return
+        if not waiting.result():
             summary.no_subscriber.append(kind)
 
 
@@ -156,7 +165,7 @@ async def replay(
         "truth": keys.sim_truth,
     }
     first_keys = {kind: publish_key[kind](src) for kind, src in scan.first_source.items()}
-    await _wait_for_subscribers(bus, first_keys, wait_s, summary)
+    await _wait_for_subscribers(bus, first_keys, wait_s, summary, stop)
 
     start_wall_ms = _wall_ms()
     loop_plan: LoopPlan = scan.plan(gap_ms=gap_ms, seq_base=start_wall_ms if seq_from_clock else 0)
@@ -168,24 +177,25 @@ async def replay(
         """Send every record once; whether the loop ran to its end (not stopped)."""
         nonlocal sent_total
         sent_in_loop = 0
-        for t_ms, kind, payload in read_trace(plan.path):
-            wait, stamp = pacer.due(loop_plan.offset_ms(loop, t_ms), time.monotonic())
-            if wait > 0:
-                await _sleep_or_stop(stop, wait)
-            elif sent_total % YIELD_EVERY == 0:
-                await asyncio.sleep(0)  # running late: still let signals and progress in
-            if stop.is_set():
-                return False
-            source = source_of(kind, payload)
-            seq = seq_of(payload)
-            fresh_seq = None if seq is None else loop_plan.seq(loop, kind, source, seq)
-            body = orjson.dumps(rewrite(payload, ts_ms=stamp, seq=fresh_seq))
-            await bus.publish(publish_key[kind](source), body)
-            summary.sent[kind] += 1
-            sent_total += 1
-            sent_in_loop += 1
-            if progress is not None and sent_in_loop % PROGRESS_EVERY == 0:
-                progress(ReplayProgress(loop, sent_in_loop, sent_total))
+        with read_trace(plan.path) as reader:
+            for t_ms, kind, payload in reader:
+                wait, stamp = pacer.due(loop_plan.offset_ms(loop, t_ms), time.monotonic())
+                if wait > 0:
+                    await _sleep_or_stop(stop, wait)
+                elif sent_total % YIELD_EVERY == 0:
+                    await asyncio.sleep(0)  # running late: still let signals and progress in
+                if stop.is_set():
+                    return False
+                source = source_of(kind, payload)
+                seq = seq_of(payload)
+                fresh_seq = None if seq is None else loop_plan.seq(loop, kind, source, seq)
+                body = orjson.dumps(rewrite(payload, ts_ms=stamp, seq=fresh_seq))
+                await bus.publish(publish_key[kind](source), body)
+                summary.sent[kind] += 1
+                sent_total += 1
+                sent_in_loop += 1
+                if progress is not None and sent_in_loop % PROGRESS_EVERY == 0:
+                    progress(ReplayProgress(loop, sent_in_loop, sent_total))
         if progress is not None:
             progress(ReplayProgress(loop, sent_in_loop, sent_total))
         return True
