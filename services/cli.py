@@ -350,6 +350,30 @@ def parking(
     raise typer.Exit(serve("parking", main, _bus_settings(connect)))
 
 
+@app.command("db-migrate")
+def db_migrate(
+    database_url: Annotated[
+        str, typer.Option(envvar="DATABASE_URL", help="SQLAlchemy URL (SQLite file by default)")
+    ] = "sqlite:///var/parkwise.db",
+) -> None:
+    """Bring the parking database to the newest schema (Alembic), then exit."""
+    from sqlalchemy.exc import OperationalError
+
+    from services.parking.store import make_engine, migrate
+
+    if database_url.startswith("sqlite:///"):
+        Path(database_url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
+    engine = make_engine(database_url)
+    try:
+        migrate(engine)
+    except OperationalError as exc:
+        err.print(f"[red]database unreachable:[/] {exc.orig}")
+        raise typer.Exit(1) from exc
+    finally:
+        engine.dispose()
+    err.print("database schema up to date")
+
+
 @app.command()
 def feed(
     site: SiteArg,

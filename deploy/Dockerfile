@@ -1,0 +1,18 @@
+# One image for every Parkwise service: `docker run IMAGE <parkwise command>`.
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1
+WORKDIR /app
+
+COPY pyproject.toml README.md ./
+COPY shared ./shared
+COPY gateway ./gateway
+COPY services ./services
+COPY deploy ./deploy
+RUN pip install -e . && python -m services.replay.demo /app/var/traces
+
+RUN useradd --system --uid 10001 parkwise && mkdir -p /app/var && chown -R parkwise /app/var
+USER parkwise
+
+ENTRYPOINT ["parkwise"]
+CMD ["--help"]
