@@ -103,7 +103,7 @@ class ParkingService:
         self.zones = ZoneCounter.from_book(self.book, site_id=site.id)
         self.guidance = GuidanceEngine.from_site(site, states=self.book.states())
         self.panels = PanelBoard.from_site(site)
-        self.vehicles: dict[str, TrackEstimate] = {}
+        self.vehicles: dict[str, tuple[int, bytes]] = {}  # vehicle -> (ts_ms, estimate)
         self.history_interval_ms = history_interval_ms
         self.history_retention_ms = history_retention_ms
         self.low_battery_v = low_battery_v
@@ -222,7 +222,7 @@ class ParkingService:
         await self._commit(self.book.expire(now))
         self.guidance.expire(now)
         await self.flush_history(now)
-        stale = [v for v, e in self.vehicles.items() if now - e.ts_ms > self.vehicle_max_age_ms]
+        stale = [v for v, e in self.vehicles.items() if now - e[0] > self.vehicle_max_age_ms]
         for v in stale:
             del self.vehicles[v]
 
@@ -247,18 +247,33 @@ class ParkingService:
     # -- guidance ----------------------------------------------------------------------------
 
     def on_track(self, payload: bytes) -> None:
+        """Keep a vehicle's latest estimate (parsed in full only when it is used)."""
         try:
-            est = decode(TrackEstimate, payload)
-        except ContractError:
+            head = orjson.loads(payload)
+            vehicle, ts_ms = head["vehicle"], head["ts_ms"]
+        except (orjson.JSONDecodeError, KeyError, TypeError):
             self.counters["bad_track"] += 1
             return
-        old = self.vehicles.get(est.vehicle)
-        if old is not None and est.ts_ms < old.ts_ms:
+        if not isinstance(vehicle, str) or not isinstance(ts_ms, int):
+            self.counters["bad_track"] += 1
             return
-        self.vehicles[est.vehicle] = est
-        last = self._sampled_ms.get(est.vehicle)
-        if last is None or est.ts_ms - last >= self.history_interval_ms or est.ts_ms < last:
-            self._sampled_ms[est.vehicle] = est.ts_ms
+        old = self.vehicles.get(vehicle)
+        if old is not None and ts_ms < old[0]:
+            return
+        last = self._sampled_ms.get(vehicle)
+        sample = last is None or ts_ms - last >= self.history_interval_ms or ts_ms < last
+        if sample or old is None:
+            try:
+                est = decode(TrackEstimate, payload)
+            except ContractError:
+                self.counters["bad_track"] += 1
+                return
+            if est.vehicle != vehicle:
+                self.counters["bad_track"] += 1
+                return
+        self.vehicles[vehicle] = (ts_ms, payload)
+        if sample:
+            self._sampled_ms[vehicle] = ts_ms
             self._history.append(
                 TrackPoint(
                     vehicle=est.vehicle,
@@ -274,6 +289,18 @@ class ParkingService:
                     road=est.road,
                 )
             )
+
+    def latest(self, vehicle: str) -> TrackEstimate | None:
+        """A vehicle's latest estimate, validated; None if none (or it does not validate)."""
+        entry = self.vehicles.get(vehicle)
+        if entry is None:
+            return None
+        try:
+            return decode(TrackEstimate, entry[1])
+        except ContractError:
+            self.counters["bad_track"] += 1
+            del self.vehicles[vehicle]
+            return None
 
     async def on_guidance(self, query: Query) -> bytes:
         p = query.params
@@ -291,8 +318,8 @@ class ParkingService:
             except ValueError as exc:
                 raise QueryRefused(b'{"error": "x, y and heading must be numbers"}') from exc
             g = self.guidance.guide(vehicle, x, y, heading, now)
-        elif vehicle in self.vehicles:
-            g = self.guidance.guide_estimate(self.vehicles[vehicle], now)
+        elif (est := self.latest(vehicle)) is not None:
+            g = self.guidance.guide_estimate(est, now)
         else:
             raise QueryRefused(b'{"error": "no track for this vehicle"}')
         if g is None:
@@ -423,8 +450,8 @@ class ParkingService:
             ids = tuple(x.id for x in self.site.sensors) if item is None else (item,)
             items = [self.sensor_item(x, now) for x in ids]
         elif topic == "vehicles":
-            ests = list(self.vehicles.values()) if item is None else [self.vehicles.get(item)]
-            items = [e.model_dump(mode="json") for e in ests if e is not None]
+            ids = tuple(self.vehicles) if item is None else (item,)
+            items = [e.model_dump(mode="json") for v in ids if (e := self.latest(v)) is not None]
         elif topic == "history":
             vehicle = query.params.get("vehicle", item or "")
             try:
