@@ -1,4 +1,14 @@
 # One image for every Parkwise service: `docker run IMAGE <parkwise command>`.
+
+# the web clients, built from npm packages (nothing of them is committed)
+FROM node:20-slim AS web
+WORKDIR /app/web
+COPY web/package.json web/package-lock.json ./
+RUN npm ci --no-audit --no-fund
+COPY web/build.mjs ./
+COPY web/src ./src
+RUN node build.mjs
+
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1
@@ -9,6 +19,7 @@ COPY shared ./shared
 COPY gateway ./gateway
 COPY services ./services
 COPY deploy ./deploy
+COPY --from=web /app/web/dist ./web/dist
 RUN pip install -e . && python -m services.replay.demo /app/var/traces
 
 RUN useradd --system --uid 10001 parkwise && mkdir -p /app/var && chown -R parkwise /app/var

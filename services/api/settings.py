@@ -27,6 +27,12 @@ DEV_SECRET = "parkwise-development-secret-do-not-use-in-production"
 DEV_OPERATOR = "operator"
 DEV_PASSWORD = "parkwise"
 Origins = Annotated[list[str], NoDecode]
+WEB_DIST = Path(__file__).resolve().parents[2] / "web" / "dist"
+
+
+def _built_web_clients() -> Path | None:
+    """The web clients built in this checkout (``make web``), if they are."""
+    return WEB_DIST if (WEB_DIST / "index.html").is_file() else None
 
 
 class ApiSettings(BaseSettings):
@@ -58,7 +64,9 @@ class ApiSettings(BaseSettings):
     )
     query_timeout_s: float = Field(default=3.0, gt=0, le=60)
     vehicle_max_age_s: float = Field(default=120.0, gt=0, description="latest estimates kept")
-    static_dir: Path | None = Field(default=None, description="web clients to serve at /")
+    static_dir: Path | None = Field(
+        default_factory=_built_web_clients, description="web clients to serve at / (built ones)"
+    )
     tile_url: str | None = Field(default=None, description="map tile URL template (optional)")
     log_level: str = "INFO"
 

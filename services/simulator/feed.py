@@ -77,7 +77,10 @@ async def feed(
         await bus.publish(keys.occupancy_report(sensor), orjson.dumps(msg))
         sent["occupancy"] += 1
 
+    # what is published before the gateway subscribes is lost: wait for it (up to 30 s)
+    await bus.wait_for_subscribers(keys.rssi_report("feed"), timeout_s=30.0)
     if occupancy:
+        await bus.wait_for_subscribers(keys.occupancy_report(sensors[0]), timeout_s=30.0)
         for s in sensors:
             await occupancy_report(s, start_ms)
     # spot changes as a Poisson process over all spots

@@ -54,13 +54,16 @@ async def served(tmp_path: Path) -> AsyncIterator[tuple[Stack, str]]:
 
 
 async def frames_until(ws: ClientConnection, pred: Any, timeout: float = 3.0) -> list[dict]:
+    """Frames up to the first that ``pred`` accepts; heartbeats (they come any time) apart."""
     got: list[dict] = []
     async with asyncio.timeout(timeout):
         while True:
             f = orjson.loads(await ws.recv())
-            got.append(f)
             if pred(f):
+                got.append(f)
                 return got
+            if f["type"] != "heartbeat":
+                got.append(f)
 
 
 def _now() -> int:

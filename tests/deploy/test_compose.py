@@ -163,3 +163,13 @@ def test_make_run_and_compose_start_the_same_entry_points_with_the_same_options(
     # the router: the Python router locally, zenohd with the ACL config in compose
     assert local["feed"][0] == "feed" and compose["replayer"][0] == "replay"
     assert local["router"][0] == "router" and "zenoh" not in OURS
+
+
+def test_the_dockerfile_copies_what_exists_and_runs_parkwise() -> None:
+    lines = (ROOT / "deploy" / "Dockerfile").read_text().splitlines()
+    copies = [ln.split()[1:-1] for ln in lines if ln.startswith("COPY ") and "--from" not in ln]
+    assert copies
+    for sources in copies:
+        for src in sources:
+            assert (ROOT / src).exists(), src
+    assert 'ENTRYPOINT ["parkwise"]' in lines
