@@ -21,7 +21,6 @@ import time
 from collections import Counter
 from typing import Any
 
-import httpx
 import orjson
 from websockets.asyncio.client import connect
 
@@ -29,15 +28,18 @@ __all__ = ["main"]
 
 
 async def http_load(args: argparse.Namespace) -> dict[str, Any]:
+    """``--concurrency`` clients on one keep-alive connection each (aiohttp: a load side
+    light enough that the server, not the client, is what is measured)."""
+    import aiohttp
+
     vehicles = args.vehicles.split(",")
     headers = {"Authorization": f"Bearer {args.token}"}
     lat: dict[str, list[float]] = {"position": [], "guidance": []}
     status: Counter[str] = Counter()
-    limits = httpx.Limits(
-        max_connections=args.concurrency, max_keepalive_connections=args.concurrency
-    )
-    async with httpx.AsyncClient(
-        base_url=args.url, headers=headers, limits=limits, timeout=10
+    connector = aiohttp.TCPConnector(limit=args.concurrency)
+    timeout = aiohttp.ClientTimeout(total=10)
+    async with aiohttp.ClientSession(
+        args.url, headers=headers, connector=connector, timeout=timeout
     ) as c:
         stop_at = time.perf_counter() + args.duration
 
@@ -51,8 +53,9 @@ async def http_load(args: argparse.Namespace) -> dict[str, Any]:
                     r = await c.get(f"/api/v1/vehicles/{v}")
                 else:
                     r = await c.post(f"/api/v1/vehicles/{v}/guidance")
+                await r.read()
                 lat[kind].append((time.perf_counter() - t0) * 1000.0)
-                status[f"{kind}_{r.status_code}"] += 1
+                status[f"{kind}_{r.status}"] += 1
                 k += args.concurrency
 
         t0 = time.perf_counter()
