@@ -183,11 +183,27 @@ def bench_e2e(
     ] = 5000,
     duration: Annotated[float, typer.Option(min=3.0, help="Seconds of traffic")] = 30.0,
     shards: Annotated[int, typer.Option(min=1, help="Tracking shards")] = 2,
+    self_calibrate: Annotated[
+        bool,
+        typer.Option("--self-calibrate/--no-self-calibrate", help="Tracking refits the channel"),
+    ] = True,
+    stages: Annotated[
+        bool, typer.Option("--stages", help="Also time the gateway and tracking outputs")
+    ] = False,
 ) -> None:
     """The whole platform: report publish to position on a WebSocket, and messages lost."""
     from services.bench.e2e import run as run_e2e
 
-    emit_json_line(run_e2e(vehicles, duration, shards=shards, console=err))
+    emit_json_line(
+        run_e2e(
+            vehicles,
+            duration,
+            shards=shards,
+            console=err,
+            self_calibrate=self_calibrate,
+            stages=stages,
+        )
+    )
 
 
 @bench_app.command("guidance")
@@ -302,11 +318,19 @@ def tracking(
     shard: Annotated[list[int], typer.Option(help="Shard(s) this instance owns")] = [0],  # noqa: B006
     shards: Annotated[int, typer.Option(min=1, help="Total number of shards")] = 1,
     tick_ms: Annotated[int, typer.Option(min=1, max=1000)] = 20,
+    self_calibrate: Annotated[
+        bool,
+        typer.Option(
+            "--self-calibrate/--no-self-calibrate",
+            help="Refit the radio channel from live reports (off for a surveyed site)",
+        ),
+    ] = True,
     connect: ConnectOpt = None,
 ) -> None:
     """A tracking instance: one IMM / road tracker per vehicle of its shards."""
     from services.runtime import configure_logging, serve
     from services.tracking.service import TrackingService
+    from services.tracking.tracker import TrackerConfig
 
     s = open_site(site)
     configure_logging("tracking")
@@ -317,6 +341,7 @@ def tracking(
             bus,
             shards=shard,
             n_shards=shards,
+            config=TrackerConfig(self_calibrate=self_calibrate),
             tick_ms=tick_ms,
             instance=f"tracking-{'-'.join(map(str, shard))}",
         ).run()

@@ -10,7 +10,8 @@ vehicle's estimates: the latency of a report is the time from its publish to its
 arriving there.
 
 Lost: reports published that never arrived as a position, less those the tracker accounted
-for without an estimate (no position fix from the readings, a report older than its track);
+for without an estimate (no position fix from the readings, a fix with no road under it for
+a new track, a report older than its track);
 the figures of each stage (gateway accepted, tracking measurements and estimates, frames
 delivered) are printed so that a loss can be placed.
 """
@@ -62,6 +63,8 @@ def run(
     shards: int = 2,
     seed: int = 0,
     console: Console | None = None,
+    self_calibrate: bool = True,
+    stages: bool = False,
 ) -> dict[str, Any]:
     from services.sites.grid import generate_grid_for_spots, write_site
 
@@ -82,7 +85,15 @@ def run(
         *(
             ServiceSpec(
                 f"tracking-{k}",
-                ("tracking", str(site_path), "--shard", str(k), "--shards", str(shards)),
+                (
+                    "tracking",
+                    str(site_path),
+                    "--shard",
+                    str(k),
+                    "--shards",
+                    str(shards),
+                    "--self-calibrate" if self_calibrate else "--no-self-calibrate",
+                ),
             )
             for k in range(shards)
         ),
@@ -99,11 +110,12 @@ def run(
     platform.start()
     try:
         _wait_ready(url)
-        result = asyncio.run(_bench(site, endpoint, url, schedule, shards, console))
+        result = asyncio.run(_bench(site, endpoint, url, schedule, shards, console, stages))
     finally:
         platform.stop()
         log.close()
     result["vehicles"] = vehicles
+    result["self_calibrate"] = self_calibrate
     return result
 
 
@@ -114,6 +126,7 @@ async def _bench(
     schedule: list[list[dict[str, Any]]],
     shards: int,
     console: Console,
+    stages: bool = False,
 ) -> dict[str, Any]:
     keys = SiteKeys(site.id)
     async with httpx.AsyncClient(base_url=url) as http:
@@ -146,6 +159,18 @@ async def _bench(
     seq = dict.fromkeys(sensors, 0)
     sent_rssi = sent_occ = 0
     late_s = 0.0
+    stage_ms: dict[str, list[float]] = {"gateway out": [], "tracking out": []}
+    watchers: list[asyncio.Task[None]] = []
+    if stages:  # the delay to each stage's output too (costs this process some CPU)
+        for name, expr in (("gateway out", keys.measurements()), ("tracking out", keys.tracks())):
+            sub = bus.subscribe(expr, queue_size=1_000_000)
+
+            async def watch(sub: Any = sub, name: str = name) -> None:
+                async for sample in sub:
+                    now = time.time_ns() / 1e6
+                    stage_ms[name].append(now - orjson.loads(sample.payload)["ts_ms"])
+
+            watchers.append(asyncio.create_task(watch()))
     try:
         assert await bus.wait_for_subscribers(keys.rssi_report("probe"), timeout_s=20)
 
@@ -191,6 +216,8 @@ async def _bench(
         replies = await bus.query(keys.state("tracking") + "/**")
         tracking = [orjson.loads(r.payload)[0] for r in replies if r.ok]
     finally:
+        for w in watchers:
+            w.cancel()
         await bus.close()
     out, _ = await sink.communicate()
     got = orjson.loads(out.splitlines()[-1])
@@ -199,7 +226,7 @@ async def _bench(
         k: sum(int(x.get(k, 0)) for x in tracking)
         for k in ("measurements", "estimates", "no_fix", "no_road_fix", "out_of_order", "reports")
     }
-    unaccounted = sent_rssi - got["delivered"] - t["no_fix"] - t["out_of_order"]
+    unaccounted = sent_rssi - got["delivered"] - t["no_fix"] - t["no_road_fix"] - t["out_of_order"]
     result = {
         "bench": "e2e",
         "vehicles": 0,
@@ -212,6 +239,7 @@ async def _bench(
         "tracking_measurements": t["measurements"],
         "tracking_estimates": t["estimates"],
         "no_fix": t["no_fix"],
+        "no_road_fix": t["no_road_fix"],
         "out_of_order": t["out_of_order"],
         "delivered": got["delivered"],
         "ws_dropped": got["dropped"],
@@ -227,10 +255,20 @@ async def _bench(
     table.add_row("gateway accepted", str(gw["accepted_rssi"]))
     table.add_row("tracking measurements", str(t["measurements"]))
     table.add_row("tracking estimates", str(t["estimates"]))
-    table.add_row("  no fix / out of order", f"{t['no_fix']} / {t['out_of_order']}")
+    table.add_row(
+        "  no fix / no road under it / out of order",
+        f"{t['no_fix']} / {t['no_road_fix']} / {t['out_of_order']}",
+    )
     table.add_row("positions on the WebSocket", str(got["delivered"]))
     table.add_row("lost", str(result["lost"]))
     console.print(table)
+    for name, values in stage_ms.items():
+        if values:
+            result[f"{name.replace(' ', '_')}_p50_ms"] = round(_pct(values, 50), 1)
+            result[f"{name.replace(' ', '_')}_p99_ms"] = round(_pct(values, 99), 1)
+            console.print(
+                f"report -> {name}: p50 {_pct(values, 50):.1f} ms, p99 {_pct(values, 99):.1f} ms"
+            )
     console.print(
         f"report -> WebSocket latency: p50 {result['p50_ms']} ms, p99 {result['p99_ms']} ms, "
         f"max {result['max_ms']} ms; feeder at most {result['feeder_max_late_ms']} ms late"
