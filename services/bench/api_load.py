@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import sys
+import threading
 import time
 from collections import Counter
 from typing import Any
@@ -131,7 +132,14 @@ async def sink(args: argparse.Namespace) -> dict[str, Any]:
         sys.stdout.write(orjson.dumps({"ready": 1}).decode() + "\n")
         sys.stdout.flush()
         stop_at = time.monotonic() + args.duration
-        while time.monotonic() < stop_at:
+        closed = threading.Event()  # the bench closes our stdin when it has seen enough
+
+        def watch_stdin() -> None:
+            sys.stdin.read()
+            closed.set()
+
+        threading.Thread(target=watch_stdin, daemon=True).start()
+        while time.monotonic() < stop_at and not closed.is_set():
             try:
                 text = await asyncio.wait_for(ws.recv(), 0.5)
             except TimeoutError:

@@ -33,7 +33,7 @@ from rich.console import Console
 from rich.table import Table
 
 from services.bench.api import _free_port, _pct, _wait_ready
-from services.bus import BusSettings
+from services.bus import BusError, BusSettings
 from services.bus.zenoh_bus import ZenohBus
 from services.launcher import Platform, ServiceSpec
 from shared.keys import SiteKeys
@@ -146,8 +146,9 @@ async def _bench(
         "--token",
         token,
         "--duration",
-        str(duration + 12),
+        str(duration + 300),
         stdout=asyncio.subprocess.PIPE,
+        stdin=asyncio.subprocess.PIPE,
         env={**os.environ},
     )
     assert sink.stdout is not None
@@ -211,15 +212,30 @@ async def _bench(
                 occupied[sensor] = not occupied[sensor]
                 await spot(sensor)
         feed_s = time.monotonic() - start
-        await asyncio.sleep(3.0)  # the tail
-        gw = orjson.loads((await bus.query(keys.state("rejects")))[0].payload)[0]
-        replies = await bus.query(keys.state("tracking") + "/**")
-        tracking = [orjson.loads(r.payload)[0] for r in replies if r.ok]
+        # the tail: until every stage has caught up (or two minutes); a saturated platform
+        # drains its queues late, and that lateness is in the latencies
+        drained_at = time.monotonic() + 120.0
+        gw: dict[str, Any] = {"accepted_rssi": 0, "refused": 0}
+        tracking: list[dict[str, Any]] = []
+        while time.monotonic() < drained_at:
+            await asyncio.sleep(2.0)
+            try:
+                reply = await bus.query(keys.state("rejects"), timeout_s=10)
+                gw = orjson.loads(reply[0].payload)[0]
+                replies = await bus.query(keys.state("tracking") + "/**", timeout_s=10)
+            except BusError:
+                continue
+            tracking = [orjson.loads(r.payload)[0] for r in replies if r.ok]
+            handled = sum(int(x.get("measurements", 0)) for x in tracking)
+            if gw["accepted_rssi"] + gw["refused"] >= sent_rssi and handled >= gw["accepted_rssi"]:
+                await asyncio.sleep(2.0)  # the last estimates on their way to the client
+                break
+        drain_s = time.monotonic() - start - feed_s
     finally:
         for w in watchers:
             w.cancel()
         await bus.close()
-    out, _ = await sink.communicate()
+    out, _ = await sink.communicate(b"")
     got = orjson.loads(out.splitlines()[-1])
     delays = got["delays_ms"]
     t = {
@@ -233,6 +249,7 @@ async def _bench(
         "reports": sent_rssi,
         "occupancy_reports": sent_occ,
         "feed_s": round(feed_s, 2),
+        "drain_s": round(drain_s, 2),
         "feeder_max_late_ms": round(late_s * 1000, 1),
         "gateway_accepted": gw["accepted_rssi"],
         "gateway_refused": gw["refused"],
