@@ -184,6 +184,8 @@ class Tracker:
 
     # -- self-calibration ----------------------------------------------------------------
 
+    refit_backoff_max = 16  # a converged refit waits at most 16 times the stored reports
+
     def _start_calibration(self) -> None:
         """Track in parallel with a channel-insensitive pipeline and refit the channel from it.
 
@@ -191,11 +193,51 @@ class Tracker:
         readings, not P0 or gamma; their positions, paired with the reports, feed an online
         least-squares fit of P0, gamma and each sensor's offset. Once two successive refits
         agree (``OnlineChannelCalibrator.converged``) the tracker positions with the fit.
+
+        A refit costs in proportion to the reports it stores (``n``, at the last refit).
+        Until the fit has converged, it runs every ``calibrate_every`` reports but not
+        before ``n / 2`` new ones. Once converged, a channel changes slowly: the next refit
+        waits ``b n`` reports, ``b`` = 1, 4, 16, ... growing with every refit that stays
+        converged, up to ``refit_backoff_max``, and the parallel tracker follows only a
+        fixed ``1 / b`` of the vehicles (by a hash of their id), which renews the stored
+        reports about once per interval. A refit that does not converge restarts the
+        schedule.
         """
         self._shadow = Tracker(self.site, channel_insensitive_config(self.config.lifecycle))
         self._calibrator = make_calibrator(
             self.site, self.network, self.config.calibration_min_readings
         )
+        self._settled_refits = 0  # successive refits that converged
+        self._refit_reports = 0  # reports stored at the last refit
+        self._seen_since_refit = 0  # reports received since the last refit
+        self._vehicle_rank: dict[str, float] = {}
+
+    @property
+    def _refit_backoff(self) -> int:
+        """``b`` of ``_start_calibration``: 0 until the fit has converged."""
+        if self._settled_refits == 0:
+            return 0
+        return int(min(4 ** (self._settled_refits - 1), self.refit_backoff_max))
+
+    def _followed(self, reports: Sequence[RssiReport]) -> Sequence[RssiReport]:
+        """The reports of the vehicles the parallel tracker follows (``_start_calibration``)."""
+        b = self._refit_backoff
+        if b <= 1:
+            return reports
+        import zlib
+
+        rank = self._vehicle_rank
+        for r in reports:
+            if r.vehicle not in rank:
+                rank[r.vehicle] = zlib.crc32(r.vehicle.encode()) / 2.0**32
+        return [r for r in reports if rank[r.vehicle] < 1.0 / b]
+
+    def _refit_due(self) -> bool:
+        """Whether enough reports came in since the last refit (``_start_calibration``)."""
+        every, base, b = self.config.calibrate_every, self._refit_reports, self._refit_backoff
+        if b == 0:
+            return self._since_refit >= max(every, base // 2)
+        return self._seen_since_refit >= max(every, b * base)
 
     @property
     def sensor_p0_dbm(self) -> FloatArray:
@@ -211,22 +253,27 @@ class Tracker:
         shadow, cal = self._shadow, self._calibrator
         if shadow is None or cal is None or not reports:
             return
-        estimates = shadow.step(reports)
-        if not estimates:
+        self._seen_since_refit += len(reports)
+        followed = self._followed(reports)
+        estimates = shadow.step(followed) if followed else []
+        if estimates:
+            row_of = {(r.vehicle, r.ts_ms): i for i, r in enumerate(followed)}
+            rows = [row_of[(e.vehicle, e.ts_ms)] for e in estimates]
+            readings = shadow.readings([followed[i] for i in rows])  # sparse: O(readings)
+            cal.add(np.array([[e.x_m, e.y_m] for e in estimates]), readings)
+            self._since_refit += len(estimates)
+        if not estimates or not self._refit_due() or cal.n_reports < 50:
             return
-        row_of = {(r.vehicle, r.ts_ms): i for i, r in enumerate(reports)}
-        rows = [row_of[(e.vehicle, e.ts_ms)] for e in estimates]
-        rssi = shadow.rssi_matrix([reports[i] for i in rows])
-        cal.add(np.array([[e.x_m, e.y_m] for e in estimates]), rssi)
-        self._since_refit += len(estimates)
-        if self._since_refit < self.config.calibrate_every or cal.n_reports < 50:
-            return
-        self._since_refit = 0
+        self._since_refit = self._seen_since_refit = 0
+        self._refit_reports = cal.n_reports
         fit = cal.refit()
         self.counters["calibration_refits"] += 1
         if fit is not None and cal.converged:
             self.set_channel(*channel_from_fit(self.site, fit))
             self.counters["calibrations_applied"] += 1
+            self._settled_refits += 1
+        else:
+            self._settled_refits = 0
 
     # -- positioning ---------------------------------------------------------------------
 

@@ -139,3 +139,40 @@ class Readings:
         out = v[np.maximum(self.idx, 0)]
         out[self.idx < 0] = 0.0
         return np.asarray(out)
+
+    @classmethod
+    def concat(cls, parts: Sequence[Readings], n_sensors: int | None = None) -> Readings:
+        """The reports of ``parts`` one after the other, padded to the widest."""
+        n = parts[0].n_sensors if parts else n_sensors
+        if n is None:
+            raise ValueError("concat: no parts and no n_sensors")
+        if any(p.n_sensors != n for p in parts):
+            raise ValueError("concat: parts of different sites")
+        width = max((p.idx.shape[1] for p in parts), default=1)
+        rows = sum(len(p) for p in parts)
+        idx = np.full((rows, width), -1, dtype=np.intp)
+        rssi = np.full((rows, width), np.nan)
+        at = 0
+        for p in parts:
+            k, w = p.idx.shape
+            idx[at : at + k, :w] = p.idx
+            rssi[at : at + k, :w] = p.rssi
+            at += k
+        return cls(idx, rssi, n)
+
+    def trimmed(self) -> Readings:
+        """The same readings, padded only to the widest report (moved to the first slots)."""
+        heard = self.heard
+        width = max(int(heard.sum(axis=1).max(initial=0)), 1)
+        if width == self.idx.shape[1]:
+            return self
+        order = np.argsort(~heard, axis=1, kind="stable")[:, :width]
+        keep = np.take_along_axis(heard, order, axis=1)
+        idx = np.where(keep, np.take_along_axis(self.idx, order, axis=1), -1)
+        rssi = np.where(keep, np.take_along_axis(self.rssi, order, axis=1), np.nan)
+        return Readings(idx.astype(np.intp), rssi, self.n_sensors)
+
+    def flat(self) -> tuple[IntArray, IntArray, FloatArray]:
+        """The heard readings laid end to end: report row, sensor index and RSSI."""
+        row, slot = np.nonzero(self.heard)
+        return row.astype(np.intp), self.idx[row, slot], self.rssi[row, slot]
