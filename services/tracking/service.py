@@ -22,7 +22,7 @@ from collections.abc import Callable, Sequence
 
 import orjson
 
-from services.bus import Bus, Query, Sample, Token
+from services.bus import Bus, Query, Sample, Subscription, Token
 from services.tracking.tracker import Tracker, TrackerConfig
 from shared.contracts import ContractError, RssiReport, decode, encode
 from shared.keys import SiteKeys
@@ -50,6 +50,7 @@ class TrackingService:
         config: TrackerConfig | None = None,
         tick_ms: int = 20,
         instance: str = "tracking",
+        queue_size: int = 200_000,
         clock_ms: Callable[[], int] = _wall_ms,
     ) -> None:
         if n_shards < 1 or not shards or any(not 0 <= s < n_shards for s in shards):
@@ -63,6 +64,8 @@ class TrackingService:
         self.n_shards = n_shards
         self.tick_ms = tick_ms
         self.instance = instance
+        self.queue_size = queue_size
+        self._subs: list[Subscription[Sample]] = []
         self.clock_ms = clock_ms
         self.tracker = Tracker(site, config)
         self.counters: Counter[str] = Counter()
@@ -109,6 +112,7 @@ class TrackingService:
             "instance": self.instance,
             "shards": list(self.shards),
             "tracks": len(self.tracker.lifecycle.tracks),
+            "dropped_queue_full": sum(sub.dropped for sub in self._subs),
             **dict(self.counters),
             **dict(self.tracker.counters),
         }
@@ -119,7 +123,12 @@ class TrackingService:
 
     async def run(self) -> None:
         """Serve until cancelled."""
-        subs = [self.bus.subscribe(self.keys.shard_measurements(s)) for s in self.shards]
+        # deep queues: a refit of the channel or a burst stalls a tick, never drops a report
+        subs = [
+            self.bus.subscribe(self.keys.shard_measurements(s), queue_size=self.queue_size)
+            for s in self.shards
+        ]
+        self._subs = subs
         self._tokens = [
             self.bus.declare_token(self.keys.alive("tracking", f"shard-{s}")) for s in self.shards
         ]
