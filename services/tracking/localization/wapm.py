@@ -137,6 +137,34 @@ def linear_wapm_xy(rssi: FloatArray, anchors: FloatArray, k: int | None = None) 
         return np.asarray((raw @ anchors) / total)
 
 
+def _weights(
+    r: FloatArray, heard: npt.NDArray[np.bool_], weights: WapmWeights
+) -> tuple[FloatArray, FloatArray]:
+    """WAPM weights ``alpha`` of each reading and ``beta = d alpha / d rssi`` scale, (N, n)."""
+    if weights == "linear":
+        top = np.max(np.where(heard, r, -np.inf), axis=1, keepdims=True)
+        top = np.where(np.isfinite(top), top, 0.0)
+        raw = np.exp(np.where(heard, r - top, -np.inf) * _LN10_10)
+        total = raw.sum(axis=1, keepdims=True)
+        alpha = raw / np.where(total > 0, total, 1.0)
+        return alpha, alpha * _LN10_10
+    if weights == "study":
+        rz = np.where(heard, r, 0.0)
+        total = rz.sum(axis=1, keepdims=True)
+        safe = np.where(total != 0, total, 1.0)
+        return rz / safe, np.where(heard, 1.0 / safe, 0.0)
+    raise ValueError(f"wapm_fix: unknown weights {weights!r}")
+
+
+def _covariance(b2: FloatArray, dx: FloatArray, dy: FloatArray, floor_m: float) -> FloatArray:
+    """First-order covariance of the weighted average, with a floor, (N, 2, 2)."""
+    cov = np.empty((b2.shape[0], 2, 2))
+    cov[:, 0, 0] = np.einsum("ni,ni,ni->n", b2, dx, dx) + floor_m**2
+    cov[:, 1, 1] = np.einsum("ni,ni,ni->n", b2, dy, dy) + floor_m**2
+    cov[:, 0, 1] = cov[:, 1, 0] = np.einsum("ni,ni,ni->n", b2, dx, dy)
+    return cov
+
+
 def wapm_fix(
     rssi: npt.ArrayLike | Readings,
     anchors: npt.ArrayLike,
@@ -155,29 +183,11 @@ def wapm_fix(
     heard = np.isfinite(r)
     n_used = heard.sum(axis=1).astype(np.intp)
     ok = n_used > 0
-    if weights == "linear":
-        top = np.max(np.where(heard, r, -np.inf), axis=1, keepdims=True)
-        top = np.where(np.isfinite(top), top, 0.0)
-        raw = np.exp(np.where(heard, r - top, -np.inf) * _LN10_10)
-        total = raw.sum(axis=1, keepdims=True)
-        alpha = raw / np.where(total > 0, total, 1.0)
-        beta = alpha * _LN10_10
-    elif weights == "study":
-        rz = np.where(heard, r, 0.0)
-        total = rz.sum(axis=1, keepdims=True)
-        safe = np.where(total != 0, total, 1.0)
-        alpha = rz / safe
-        beta = np.where(heard, 1.0 / safe, 0.0)
-    else:
-        raise ValueError(f"wapm_fix: unknown weights {weights!r}")
+    alpha, beta = _weights(r, heard, weights)
     xy = alpha @ a
     dx = a[None, :, 0] - xy[:, 0, None]
     dy = a[None, :, 1] - xy[:, 1, None]
-    b2 = sigma_db**2 * beta * beta
-    cov = np.empty((r.shape[0], 2, 2))
-    cov[:, 0, 0] = np.einsum("ni,ni,ni->n", b2, dx, dx) + floor_m**2
-    cov[:, 1, 1] = np.einsum("ni,ni,ni->n", b2, dy, dy) + floor_m**2
-    cov[:, 0, 1] = cov[:, 1, 0] = np.einsum("ni,ni,ni->n", b2, dx, dy)
+    cov = _covariance(sigma_db**2 * beta * beta, dx, dy, floor_m)
     xy[~ok] = np.nan
     cov[~ok] = np.nan
     return Fixes(xy=xy, cov=cov, ok=ok, n_used=n_used)
@@ -201,30 +211,12 @@ def _wapm_sparse(
     r = rd.rssi
     n_used = heard.sum(axis=1).astype(np.intp)
     ok = n_used > 0
-    if weights == "linear":
-        top = np.max(np.where(heard, r, -np.inf), axis=1, keepdims=True)
-        top = np.where(np.isfinite(top), top, 0.0)
-        raw = np.exp(np.where(heard, r - top, -np.inf) * _LN10_10)
-        total = raw.sum(axis=1, keepdims=True)
-        alpha = raw / np.where(total > 0, total, 1.0)
-        beta = alpha * _LN10_10
-    elif weights == "study":
-        rz = np.where(heard, r, 0.0)
-        total = rz.sum(axis=1, keepdims=True)
-        safe = np.where(total != 0, total, 1.0)
-        alpha = rz / safe
-        beta = np.where(heard, 1.0 / safe, 0.0)
-    else:
-        raise ValueError(f"wapm_fix: unknown weights {weights!r}")
+    alpha, beta = _weights(r, heard, weights)
     g = rd.gather(a)  # (N, K, 2)
     xy = np.einsum("nk,nkd->nd", alpha, g)
     dx = np.where(heard, g[..., 0] - xy[:, 0, None], 0.0)
     dy = np.where(heard, g[..., 1] - xy[:, 1, None], 0.0)
-    b2 = sigma_db**2 * beta * beta
-    cov = np.empty((len(rd), 2, 2))
-    cov[:, 0, 0] = np.einsum("ni,ni,ni->n", b2, dx, dx) + floor_m**2
-    cov[:, 1, 1] = np.einsum("ni,ni,ni->n", b2, dy, dy) + floor_m**2
-    cov[:, 0, 1] = cov[:, 1, 0] = np.einsum("ni,ni,ni->n", b2, dx, dy)
+    cov = _covariance(sigma_db**2 * beta * beta, dx, dy, floor_m)
     xy[~ok] = np.nan
     cov[~ok] = np.nan
     return Fixes(xy=xy, cov=cov, ok=ok, n_used=n_used)
