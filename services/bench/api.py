@@ -22,6 +22,8 @@ import socket
 import sys
 import tempfile
 import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +39,7 @@ from services.launcher import Platform, ServiceSpec
 from shared.keys import SiteKeys
 from shared.site import Site, load_site
 
-__all__ = ["run", "seed_estimate"]
+__all__ = ["bench_platform", "run", "seed_estimate"]
 
 
 def _free_port() -> int:
@@ -89,6 +91,37 @@ def _wait_ready(url: str, timeout_s: float = 60.0) -> None:
         time.sleep(0.2)
 
 
+@contextmanager
+def bench_platform(
+    tmp: Path, site_path: Path, field_side: Sequence[ServiceSpec]
+) -> Iterator[tuple[str, str]]:
+    """Router, ``field_side`` (gateway, tracking shards), parking and API on ``site_path``,
+    as their own processes with their logs in ``tmp``; yields (router endpoint, API URL)
+    once the API is ready, and stops them all."""
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    port = _free_port()
+    url = f"http://127.0.0.1:{port}"
+    specs = [
+        ServiceSpec("router", ("router", "--listen", endpoint)),
+        *field_side,
+        ServiceSpec("parking", ("parking", str(site_path))),
+        ServiceSpec("api", ("api", "--site", str(site_path), "--port", str(port))),
+    ]
+    with (tmp / "platform.log").open("w") as log:
+        platform = Platform(
+            specs,
+            endpoint,
+            console=Console(file=log, width=200),
+            env={"DATABASE_URL": f"sqlite:///{tmp / 'parking.db'}"},
+        )
+        platform.start()
+        try:
+            _wait_ready(url)
+            yield endpoint, url
+        finally:
+            platform.stop()
+
+
 def _now_ms() -> int:
     return time.time_ns() // 1_000_000
 
@@ -109,25 +142,10 @@ def run(
     site_path = write_site(generate_grid_for_spots(spots, seed=7), tmp / "grid.geojson")
     site = load_site(site_path)
     keys = SiteKeys(site.id)
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    port = _free_port()
-    url = f"http://127.0.0.1:{port}"
-    specs = [
-        ServiceSpec("router", ("router", "--listen", endpoint)),
-        ServiceSpec("gateway", ("gateway", str(site_path))),
-        ServiceSpec("parking", ("parking", str(site_path))),
-        ServiceSpec("api", ("api", "--site", str(site_path), "--port", str(port))),
-    ]
-    log = (tmp / "platform.log").open("w")
-    platform = Platform(
-        specs,
+    with bench_platform(tmp, site_path, [ServiceSpec("gateway", ("gateway", str(site_path)))]) as (
         endpoint,
-        console=Console(file=log, width=200),
-        env={"DATABASE_URL": f"sqlite:///{tmp / 'parking.db'}"},
-    )
-    platform.start()
-    try:
-        _wait_ready(url)
+        url,
+    ):
         return asyncio.run(
             _bench(
                 site,
@@ -142,9 +160,6 @@ def run(
                 console,
             )
         )
-    finally:
-        platform.stop()
-        log.close()
 
 
 async def _bench(

@@ -32,10 +32,10 @@ import orjson
 from rich.console import Console
 from rich.table import Table
 
-from services.bench.api import _free_port, _pct, _wait_ready
+from services.bench.api import _pct, bench_platform
 from services.bus import BusError, BusSettings
 from services.bus.zenoh_bus import ZenohBus
-from services.launcher import Platform, ServiceSpec
+from services.launcher import ServiceSpec
 from shared.keys import SiteKeys
 from shared.site import Site, load_site
 
@@ -76,11 +76,7 @@ def run(
     t0 = time.perf_counter()
     schedule = _schedule(site, vehicles, duration_s, seed)
     console.print(f"  {sum(map(len, schedule))} reports in {time.perf_counter() - t0:.1f} s")
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    port = _free_port()
-    url = f"http://127.0.0.1:{port}"
-    specs = [
-        ServiceSpec("router", ("router", "--listen", endpoint)),
+    field_side = [
         ServiceSpec("gateway", ("gateway", str(site_path), "--shards", str(shards))),
         *(
             ServiceSpec(
@@ -97,23 +93,9 @@ def run(
             )
             for k in range(shards)
         ),
-        ServiceSpec("parking", ("parking", str(site_path))),
-        ServiceSpec("api", ("api", "--site", str(site_path), "--port", str(port))),
     ]
-    log = (tmp / "platform.log").open("w")
-    platform = Platform(
-        specs,
-        endpoint,
-        console=Console(file=log, width=200),
-        env={"DATABASE_URL": f"sqlite:///{tmp / 'parking.db'}"},
-    )
-    platform.start()
-    try:
-        _wait_ready(url)
+    with bench_platform(tmp, site_path, field_side) as (endpoint, url):
         result = asyncio.run(_bench(site, endpoint, url, schedule, shards, console, stages))
-    finally:
-        platform.stop()
-        log.close()
     result["vehicles"] = vehicles
     result["self_calibrate"] = self_calibrate
     return result
