@@ -6,7 +6,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from shared.contracts import PanelState, Reject, ZoneState
+from shared.contracts import PanelState, Reject, TrackEstimate, ZoneState
 
 __all__ = [
     "AuditOut",
@@ -184,31 +184,16 @@ class SensorOut(BaseModel):
     )
 
 
-class VehicleOut(BaseModel):
+class VehicleOut(TrackEstimate):
     """A vehicle's latest estimate, with the radius holding its position at 95 %."""
 
-    vehicle: str
-    ts_ms: int
-    lat: float
-    lon: float
-    x_m: float
-    y_m: float
-    vx_mps: float
-    vy_mps: float
-    speed_mps: float
-    heading_deg: float
-    cov_xy_m2: tuple[tuple[float, float], tuple[float, float]]
     confidence_radius_m: float = Field(description="95 % radius of the position")
-    model_probs: dict[str, float]
-    status: Literal["tentative", "confirmed", "coasting"]
-    road: str | None
-    along_m: float | None = None
-    fix_method: str = ""
     trail: list[tuple[int, float, float]] = Field(
         default_factory=list, description="Recent [ts_ms, lat, lon], oldest first"
     )
     model_config = _examples(
         {
+            "v": 1,
             "vehicle": "car-17",
             "ts_ms": 1765533600123,
             "lat": 41.5012,

@@ -341,7 +341,7 @@ def vehicle_out(data: dict[str, Any], trail: list[tuple[int, float, float]]) -> 
     cov = data["cov_xy_m2"]
     return VehicleOut.model_validate(
         {
-            **{k: v for k, v in data.items() if k != "v"},
+            **data,
             "confidence_radius_m": confidence_radius_m(
                 ((cov[0][0], cov[0][1]), (cov[1][0], cov[1][1]))
             ),
