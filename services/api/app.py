@@ -214,6 +214,8 @@ def create_app(
     app.state.keys = keys
     app.state.metrics = metrics
     app.state.hub = hub
+    app.state.sensor_of_spot = {x.spot: x for x in site.sensors}
+    app.state.zone_names = {z.id: z.name for z in site.zones}
     app.state.authority = Authority(settings, site.id, tuple(p.id for p in site.panels))
     for default in app.state.authority.dev_defaults:
         log.warning("development mode default credentials", extra={"credential": default})

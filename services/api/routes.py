@@ -216,7 +216,7 @@ async def site_plan(
 
 
 def _zone_out(request: Request, z: dict[str, Any]) -> ZoneOut:
-    names = {zz.id: zz.name for zz in request.app.state.site.zones}
+    names: dict[str, str] = request.app.state.zone_names
     return ZoneOut.model_validate({**z, "name": names.get(z["zone"], z["zone"])})
 
 
@@ -235,8 +235,7 @@ async def zone_detail(request: Request, zone: Id, _: Annotated[Principal, Depend
 
 
 def _spot_out(request: Request, item: dict[str, Any]) -> SpotOut:
-    site = request.app.state.site
-    sensor = site.sensors[_spot_index(request)[item["spot"]]]
+    sensor = request.app.state.sensor_of_spot[item["spot"]]
     return SpotOut(
         spot=item["spot"],
         zone=item["zone"],
@@ -246,14 +245,6 @@ def _spot_out(request: Request, item: dict[str, Any]) -> SpotOut:
         lat=sensor.lat,
         lon=sensor.lon,
     )
-
-
-def _spot_index(request: Request) -> dict[str, int]:
-    index: dict[str, int] | None = getattr(request.app.state, "spot_index", None)
-    if index is None:
-        index = {s.spot: i for i, s in enumerate(request.app.state.site.sensors)}
-        request.app.state.spot_index = index
-    return index
 
 
 def _bbox(text: str | None) -> tuple[float, float, float, float] | None:
@@ -575,7 +566,7 @@ async def _ngsi_views(request: Request, want: set[str]) -> tuple[Any, list[Any],
         items = await ask(request, keys.state("zones"))
         zones = sd.zone_views(site, [ZoneState.model_validate(z) for z in items])
     if "ParkingSpot" in want:
-        by_spot = {x.spot: x for x in site.sensors}
+        by_spot = request.app.state.sensor_of_spot
         for item in await ask(request, keys.state("spots")):
             sensor = by_spot[item["spot"]]
             spot_views.append(
