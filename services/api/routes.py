@@ -554,6 +554,17 @@ def _ngsi_error(status: int, kind: str, detail: str) -> Response:
     return Response(orjson.dumps(body), status_code=status, media_type="application/json")
 
 
+def _representation(request: Request, options: str | None, format: str | None) -> Any:
+    """The NGSI-LD representation asked for, or the error response refusing the request."""
+    from services.api import standards as sd
+
+    try:
+        return sd.negotiate(request.headers.get("accept"), options, format)
+    except sd.RepresentationError as exc:
+        code = 406 if exc.reason == "not_acceptable" else 400
+        return _ngsi_error(code, "NotAcceptable" if code == 406 else "BadRequestData", str(exc))
+
+
 async def _ngsi_views(request: Request, want: set[str]) -> tuple[Any, list[Any], list[Any]]:
     from services.api import standards as sd
     from shared.contracts import ZoneState
@@ -608,12 +619,9 @@ async def ngsi_entities(
 ) -> Response:
     from services.api import standards as sd
 
-    try:
-        rep = sd.negotiate(request.headers.get("accept"), options, format)
-    except sd.RepresentationError as exc:
-        code = 406 if exc.reason == "not_acceptable" else 400
-        kind = "NotAcceptable" if code == 406 else "BadRequestData"
-        return _ngsi_error(code, kind, str(exc))
+    rep = _representation(request, options, format)
+    if isinstance(rep, Response):
+        return rep
     types = set(NGSI_TYPES) if type is None else {t.strip() for t in type.split(",")}
     unknown = types - set(NGSI_TYPES)
     if unknown:
@@ -652,11 +660,9 @@ async def ngsi_entity(
 ) -> Response:
     from services.api import standards as sd
 
-    try:
-        rep = sd.negotiate(request.headers.get("accept"), options, format)
-    except sd.RepresentationError as exc:
-        code = 406 if exc.reason == "not_acceptable" else 400
-        return _ngsi_error(code, "NotAcceptable" if code == 406 else "BadRequestData", str(exc))
+    rep = _representation(request, options, format)
+    if isinstance(rep, Response):
+        return rep
     parts = entity_id.split(":")
     kind = parts[2] if len(parts) >= 4 and parts[:2] == ["urn", "ngsi-ld"] else None
     if kind not in NGSI_TYPES:
