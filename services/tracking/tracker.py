@@ -13,6 +13,12 @@ Composed from parts, each chosen by ``TrackerConfig``:
 4. the lifecycle (``services.tracking.lifecycle``): initiation, M-of-N confirmation, NIS
    gating, coasting and deletion, out-of-order reports dropped.
 
+``snapshot()`` freezes everything the tracker needs to go on exactly as it would have (each
+track's filter state, covariances and model probabilities in the same slots, its lifecycle
+record, the counters, the channel in use and, with self-calibration, the fitted channel,
+its refit schedule and the parallel tracker), and ``Tracker.restore`` brings it back. Not
+kept: the readings the calibrator stores, so a restored tracker refits from new reports.
+
 A road fix with along-road variance ``s2`` and across-road standard deviation ``c`` feeds a
 2-D filter as ``z`` = the road point with ``R = T diag(s2, c^2) T'``, ``T = [t n]`` the
 road's tangent and normal. The tracker is pushed batches: ``step(reports) -> estimates``;
@@ -21,16 +27,17 @@ road's tangent and normal. The tracker is pushed batches: ``step(reports) -> est
 
 from __future__ import annotations
 
-from collections import Counter
+import zlib
+from collections import Counter, deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 import numpy.typing as npt
 
 from services.tracking.filters import BatchedIMM, BatchedKF1D, IMMParams, initial_state
-from services.tracking.lifecycle import Lifecycle, LifecycleParams, TrackRecord
+from services.tracking.lifecycle import Lifecycle, LifecycleParams, Status, TrackRecord
 from services.tracking.localization import (
     ChannelFit,
     OnlineChannelCalibrator,
@@ -42,6 +49,7 @@ from services.tracking.localization import (
     wapm_fix,
 )
 from services.tracking.localization.sparse import Readings
+from services.tracking.snapshot import SnapshotError, pack, unpack
 from shared.contracts import RssiReport, TrackEstimate
 from shared.site import Channel, Site
 
@@ -53,6 +61,8 @@ __all__ = [
     "channel_insensitive_config",
     "make_calibrator",
 ]
+
+_STATUS: tuple[Status, ...] = get_args(Status)  # the codes of a snapshot's track status
 
 FloatArray = npt.NDArray[np.float64]
 Positioning = Literal["ml", "wapm", "wapm-study", "multilat"]
@@ -691,3 +701,178 @@ class Tracker:
         for rec in deleted:
             self._release(rec)
         return [r.vehicle for r in coasting], [r.vehicle for r in deleted]
+
+    # -- snapshots -----------------------------------------------------------------------
+
+    @property
+    def fingerprint(self) -> str:
+        """Identifies the configuration (a snapshot only restores into the same one)."""
+        return f"{zlib.crc32(repr(self.config).encode()):08x}"
+
+    def snapshot(self, scope: str = "", taken_ms: int | None = None) -> bytes:
+        """Everything needed to go on exactly from here (module doc), as bytes.
+
+        ``scope`` names whose tracks these are (``shard-0-of-2``); ``restore`` refuses a
+        snapshot of another scope. ``taken_ms`` is the wall clock of the snapshot.
+        """
+        recs = list(self.lifecycle.tracks.values())
+        k, n_out = len(recs), self.config.lifecycle.confirm_n
+        outcomes = np.full((k, n_out), -1, dtype=np.int8)
+        for i, rec in enumerate(recs):
+            outcomes[i, : len(rec.outcomes)] = list(rec.outcomes)
+        fields = np.array(
+            [
+                (
+                    r.slot,
+                    r.created_ms,
+                    r.last_ms,
+                    r.state_ms,
+                    r.offset_ms,
+                    r.updates,
+                    r.gated_in_row,
+                    r.road,
+                    _STATUS.index(r.status),
+                )
+                for r in recs
+            ],
+            dtype=np.int64,
+        ).reshape(k, 9)
+        header: dict[str, Any] = {
+            "site": self.site.id,
+            "scope": scope,
+            "motion": self.config.motion,
+            "config": self.fingerprint,
+            "taken_ms": taken_ms,
+            "tracks": k,
+            "counters": dict(self.counters),
+            "channel": {"p0_dbm": self.channel.p0_dbm, "gamma": self.channel.gamma},
+            "since_refit": self._since_refit,
+        }
+        arrays: dict[str, npt.ArrayLike] = {
+            "vehicle": np.array([r.vehicle for r in recs], dtype=np.str_),
+            "track": fields,
+            "outcomes": outcomes,
+            "sensor_p0_dbm": self._p0,
+        }
+        if self.config.motion != "raw":
+            bank = self._kf1d if self.config.motion == "kf1d" else self._imm
+            slots = np.flatnonzero(bank._slots.used)
+            header["bank_capacity"] = bank.capacity
+            arrays["bank_slots"] = slots
+            arrays["bank_x"] = bank._x[..., slots]
+            arrays["bank_P"] = bank._P[..., slots]
+            if bank is self._imm:
+                arrays["bank_mu"] = self._imm._mu[:, slots]
+                arrays["bank_cbar"] = self._imm._cbar[:, slots]
+        cal, shadow = self._calibrator, self._shadow
+        if cal is not None and shadow is not None:
+            fit = cal.fit
+            header["calibration"] = {
+                "p0_dbm": fit.p0_dbm,
+                "gamma": fit.gamma,
+                "sigma_db": fit.sigma_db,
+                "n": fit.n,
+                "converged": cal.converged,
+                "settled_refits": self._settled_refits,
+                "refit_reports": self._refit_reports,
+                "seen_since_refit": self._seen_since_refit,
+                "offsets": fit.sensor_offsets_db is not None,
+            }
+            arrays["cal_cov"] = fit.cov
+            if fit.sensor_offsets_db is not None:
+                arrays["cal_offsets"] = fit.sensor_offsets_db
+            arrays["shadow"] = np.frombuffer(shadow.snapshot(scope, taken_ms), dtype=np.uint8)
+        return pack(header, arrays)
+
+    @classmethod
+    def restore(
+        cls, site: Site, data: bytes, config: TrackerConfig | None = None, scope: str = ""
+    ) -> Tracker:
+        """A tracker of ``site`` and ``config`` in the state of ``snapshot(scope)``.
+
+        ``SnapshotError`` for a snapshot of another site, scope, configuration or version.
+        """
+        tracker = cls(site, config)
+        head, arr = unpack(
+            data,
+            {
+                "site": site.id,
+                "scope": scope,
+                "motion": tracker.config.motion,
+                "config": tracker.fingerprint,
+            },
+        )
+        try:
+            tracker._load(head, arr, scope)
+        except (KeyError, IndexError, ValueError, TypeError) as exc:
+            raise SnapshotError(f"inconsistent snapshot: {exc!r}") from exc
+        return tracker
+
+    def _load(self, head: dict[str, Any], arr: dict[str, npt.NDArray[Any]], scope: str) -> None:
+        cfg = self.config
+        fields = arr["track"].reshape(-1, 9)
+        vehicles = [str(v) for v in arr["vehicle"]]
+        if len(vehicles) != fields.shape[0]:
+            raise ValueError("track fields and vehicles differ in length")
+        tracks = self.lifecycle.tracks
+        for vehicle, row, outs in zip(vehicles, fields.tolist(), arr["outcomes"], strict=True):
+            slot, created, last, state, offset, updates, gated, road, status = row
+            tracks[vehicle] = TrackRecord(
+                vehicle=vehicle,
+                slot=slot,
+                created_ms=created,
+                last_ms=last,
+                status=_STATUS[status],
+                outcomes=deque(bool(o) for o in outs if o >= 0),
+                gated_in_row=gated,
+                updates=updates,
+                road=road,
+                state_ms=state,
+                offset_ms=offset,
+            )
+        self.counters.clear()
+        self.counters.update({str(k): int(v) for k, v in head["counters"].items()})
+        channel = head["channel"]
+        self.set_channel(
+            self.site.channel.model_copy(
+                update={"p0_dbm": float(channel["p0_dbm"]), "gamma": float(channel["gamma"])}
+            ),
+            np.array(arr["sensor_p0_dbm"], dtype=float),
+        )
+        self._since_refit = int(head["since_refit"])
+        if cfg.motion != "raw":
+            cap, slots = int(head["bank_capacity"]), np.asarray(arr["bank_slots"], dtype=np.intp)
+            bank: BatchedKF1D | BatchedIMM
+            if cfg.motion == "kf1d":
+                bank = self._kf1d = BatchedKF1D(cfg.sigma_1d_mps2, capacity=cap)
+            else:
+                bank = self._imm = BatchedIMM(self.imm_params, capacity=cap)
+                self._imm._mu[:, slots] = arr["bank_mu"]
+                self._imm._cbar[:, slots] = arr["bank_cbar"]
+            bank._slots.used[slots] = True
+            bank._x[..., slots] = arr["bank_x"]
+            bank._P[..., slots] = arr["bank_P"]
+        cal_head = head.get("calibration")
+        if cal_head is not None and self._calibrator is not None:
+            cal = self._calibrator
+            cal._fit = ChannelFit(
+                p0_dbm=float(cal_head["p0_dbm"]),
+                gamma=float(cal_head["gamma"]),
+                sensor_offsets_db=(
+                    np.array(arr["cal_offsets"], dtype=float) if cal_head["offsets"] else None
+                ),
+                sigma_db=float(cal_head["sigma_db"]),
+                cov=np.array(arr["cal_cov"], dtype=float),
+                n=int(cal_head["n"]),
+            )
+            cal._previous = None
+            cal._converged = bool(cal_head["converged"])
+            self._settled_refits = int(cal_head["settled_refits"])
+            self._refit_reports = int(cal_head["refit_reports"])
+            self._seen_since_refit = int(cal_head["seen_since_refit"])
+            self._shadow = Tracker.restore(
+                self.site,
+                arr["shadow"].tobytes(),
+                channel_insensitive_config(cfg.lifecycle),
+                scope,
+            )
