@@ -1,13 +1,30 @@
-"""The tracking service: one tracker per shard, measurements in, track estimates out.
+"""The tracking service: one tracker per shard it owns, measurements in, estimates out.
 
-It subscribes to ``.../meas/<shard>/**`` for each shard it owns, gathers the measurements
+It wants the shards ``shards`` (of ``n_shards``) and owns each one it wins through
+liveliness (``services.tracking.ownership``): at most one instance tracks a shard, and the
+others stand by. An owner subscribes to ``.../meas/<shard>/*``, gathers the measurements
 that arrive within one tick (``tick_ms``, 20-50 ms, on a fixed grid of ticks) into one batch
 for the batched engine, and publishes one ``TrackEstimate`` per update on
 ``.../track/<vehicle>``. Once a second it marks silent tracks coasting, publishes their
-predicted estimates, and deletes tracks silent past the deletion time. It declares a
-liveliness token per shard it owns, so that its ownership of a shard is visible to everyone
-on the bus. A malformed measurement is counted and skipped (the gateway should never let one
-through).
+predicted estimates, and deletes tracks silent past the deletion time. It declares the
+owner token ``.../alive/tracking/shard-<k>`` of each shard it owns, so that its ownership
+is visible to everyone on the bus. A malformed measurement is counted and skipped (the
+gateway should never let one through).
+
+Surviving a crash: every ``snapshot_ms`` an owner publishes each shard's tracker snapshot
+(``Tracker.snapshot``) on ``.../snapshot/tracking/shard-<k>`` and, given a ``state_dir``,
+writes it to a file there (atomically). A hot standby (``standby=True``) keeps the latest
+snapshot it received and the measurements of the shard of the last ``buffer_ms``. When it
+claims the shard it restores the newest snapshot it has (received, or from the file) and
+replays the buffered measurements that the snapshot does not hold (per vehicle, those
+stamped after the track's last applied report), so a crash loses no report that reached
+the standby. Without a standby, a restarted instance resumes from the file, unless the file
+is older than the track deletion time (its tracks would all be gone). A cold standby
+(``standby=False``) only waits for the shard and resumes from the file.
+
+The stats queryable ``.../query/state/tracking/<instance>`` answers what the instance
+does: its role, the shards it owns and stands by for, the age of the last snapshot of each
+(published by an owner, received by a standby), its takeovers, and its counters.
 """
 
 from __future__ import annotations
@@ -17,24 +34,56 @@ import contextlib
 import logging
 import math
 import time
-from collections import Counter
-from collections.abc import Callable, Sequence
+from collections import Counter, deque
+from collections.abc import AsyncIterator, Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
 
 import orjson
 
-from services.bus import Bus, Query, Sample, Subscription, Token
+from services.bus import Bus, LivelinessEvent, Query, Sample, Subscription, Token
+from services.tracking.ownership import Candidate, Claim
+from services.tracking.snapshot import (
+    SnapshotError,
+    peek,
+    read_snapshot,
+    snapshot_path,
+    write_snapshot,
+)
 from services.tracking.tracker import Tracker, TrackerConfig
 from shared.contracts import ContractError, RssiReport, decode, encode
-from shared.keys import SiteKeys
+from shared.keys import KeySpaceError, SiteKeys, parse_candidate
 from shared.site import Site
 
 __all__ = ["TrackingService"]
 
 log = logging.getLogger("parkwise.tracking")
 
+EventKind = Literal["meas", "snapshot", "candidate", "owner"]
+
 
 def _wall_ms() -> int:
     return time.time_ns() // 1_000_000
+
+
+@dataclass
+class _Shard:
+    """What the service holds for one shard it wants."""
+
+    index: int
+    scope: str  # shard-<k>-of-<n>: what its snapshots belong to
+    group: str  # shard-<k>: its key chunk
+    claim: Claim
+    tracker: Tracker | None = None  # while it owns the shard
+    owner_token: Token | None = None
+    meas: Subscription[Sample] | None = None
+    batch: list[Sample] = field(default_factory=list)
+    buffer: deque[tuple[int, Sample]] = field(default_factory=deque)  # (arrival ms, sample)
+    received: bytes | None = None  # the latest snapshot received while standing by
+    received_ms: int | None = None  # its taken_ms
+    published_ms: int | None = None  # taken_ms of the last snapshot published as owner
+    dropped_buffer: int = 0
 
 
 class TrackingService:
@@ -52,120 +101,367 @@ class TrackingService:
         instance: str = "tracking",
         queue_size: int = 200_000,
         clock_ms: Callable[[], int] = _wall_ms,
+        standby: bool = True,
+        state_dir: Path | None = None,
+        snapshot_ms: int = 500,
+        settle_ms: int = 500,
+        buffer_ms: int | None = None,
     ) -> None:
         if n_shards < 1 or not shards or any(not 0 <= s < n_shards for s in shards):
             raise ValueError(f"shards {list(shards)} must be in [0, {n_shards})")
         if not 1 <= tick_ms <= 1000:
             raise ValueError("tick_ms must be in [1, 1000]")
+        if snapshot_ms < 1 or settle_ms < 0:
+            raise ValueError("snapshot_ms must be >= 1 and settle_ms >= 0")
         self.site = site
         self.bus = bus
         self.keys = SiteKeys(site.id)
         self.shards = tuple(sorted(set(shards)))
         self.n_shards = n_shards
+        self.config = config or TrackerConfig()
         self.tick_ms = tick_ms
         self.instance = instance
         self.queue_size = queue_size
-        self._subs: list[Subscription[Sample]] = []
         self.clock_ms = clock_ms
-        self.tracker = Tracker(site, config)
+        self.standby = standby
+        self.state_dir = state_dir
+        self.snapshot_ms = snapshot_ms
+        self.settle_ms = settle_ms
+        # a standby's buffer must reach back past the last snapshot it may resume from
+        self.buffer_ms = max(3000, 4 * snapshot_ms) if buffer_ms is None else buffer_ms
+        self.candidate = Candidate(clock_ms(), instance)
         self.counters: Counter[str] = Counter()
-        self._tokens: list[Token] = []
+        self._shards: dict[int, _Shard] = {}
+        self._events: asyncio.Queue[tuple[EventKind, int, Any]] = asyncio.Queue()
+        self._tasks: list[asyncio.Task[None]] = []
+        self._closing: list[Subscription[Any] | Token] = []
         self._last_stats_ms = 0
 
-    async def step(self, samples: Sequence[Sample]) -> int:
-        """Apply one tick's measurements; returns the number of estimates published."""
+    # -- tracking ------------------------------------------------------------------------
+
+    def _decode(self, samples: Sequence[Sample]) -> list[RssiReport]:
         reports: list[RssiReport] = []
         for s in samples:
             try:
                 reports.append(decode(RssiReport, s.payload))
             except ContractError as exc:
                 self.counters[f"bad_measurement_{exc.reason}"] += 1
+        return reports
+
+    async def _apply(self, tracker: Tracker, reports: Sequence[RssiReport]) -> int:
         if not reports:
             return 0
-        estimates = self.tracker.step(reports, self.clock_ms())
+        estimates = tracker.step(reports, self.clock_ms())
         for est in estimates:
             await self.bus.publish(self.keys.track(est.vehicle), encode(est))
         self.counters["measurements"] += len(reports)
         self.counters["estimates"] += len(estimates)
         return len(estimates)
 
+    async def step(self, shard: int, samples: Sequence[Sample]) -> int:
+        """Apply one tick's measurements of an owned shard; returns the estimates published."""
+        tracker = self._shards[shard].tracker
+        if tracker is None:
+            raise RuntimeError(f"shard {shard} is not owned")
+        return await self._apply(tracker, self._decode(samples))
+
     async def housekeeping(self, now_ms: int) -> None:
         """Coast and delete silent tracks; publish the coasting predictions."""
-        self.tracker.tick(now_ms)
+        for sh in self._shards.values():
+            if sh.tracker is None:
+                continue
+            sh.tracker.tick(now_ms)
+            for est in sh.tracker.coast(now_ms):
+                await self.bus.publish(self.keys.track(est.vehicle), encode(est))
+                self.counters["coasting_estimates"] += 1
         if now_ms - self._last_stats_ms >= 10_000:
             self._last_stats_ms = now_ms
-            log.info(
-                "stats",
-                extra={
-                    "tracks": len(self.tracker.lifecycle.tracks),
-                    **dict(self.counters),
-                    **dict(self.tracker.counters),
-                },
-            )
-        for est in self.tracker.coast(now_ms):
-            await self.bus.publish(self.keys.track(est.vehicle), encode(est))
-            self.counters["coasting_estimates"] += 1
+            log.info("stats", extra=self.stats())
+
+    # -- snapshots -----------------------------------------------------------------------
+
+    def _file(self, sh: _Shard) -> Path | None:
+        return (
+            None
+            if self.state_dir is None
+            else snapshot_path(self.state_dir, self.site.id, sh.scope)
+        )
+
+    async def publish_snapshot(self, sh: _Shard, now_ms: int) -> None:
+        """Publish the snapshot of an owned shard, and write it to the state directory."""
+        assert sh.tracker is not None
+        data = sh.tracker.snapshot(sh.scope, taken_ms=now_ms)
+        await self.bus.publish(self.keys.snapshot("tracking", sh.group), data, reliable=False)
+        sh.published_ms = now_ms
+        self.counters["snapshots_published"] += 1
+        path = self._file(sh)
+        if path is not None:
+            try:
+                await asyncio.to_thread(write_snapshot, path, data)
+            except OSError as exc:
+                self.counters["snapshot_write_errors"] += 1
+                log.warning("cannot write snapshot", extra={"path": str(path), "error": str(exc)})
+
+    def _received(self, sh: _Shard, payload: bytes) -> None:
+        if sh.tracker is not None:
+            self.counters["snapshots_ignored_owner"] += 1  # crossing claims (ownership doc)
+            return
+        try:
+            taken = peek(payload).get("taken_ms")
+        except SnapshotError as exc:
+            self.counters["bad_snapshots"] += 1
+            log.warning("bad snapshot", extra={"shard": sh.index, "error": str(exc)})
+            return
+        if isinstance(taken, int) and (sh.received_ms is None or taken >= sh.received_ms):
+            sh.received, sh.received_ms = payload, taken
+            self.counters["snapshots_received"] += 1
+
+    def _resume_from(self, sh: _Shard, now_ms: int) -> tuple[bytes | None, str]:
+        """The newest snapshot this instance has for a shard: received, or the file's."""
+        best, source = sh.received, "standby"
+        best_ms = sh.received_ms or 0
+        path = self._file(sh)
+        if path is not None:
+            max_age = int(self.config.lifecycle.delete_after_s * 1000)
+            try:
+                data = read_snapshot(path, now_ms, max_age)
+            except (SnapshotError, OSError) as exc:
+                self.counters["bad_snapshot_files"] += 1
+                log.warning("unusable snapshot file", extra={"path": str(path), "error": str(exc)})
+                data = None
+            if data is not None:
+                taken = peek(data).get("taken_ms")
+                if best is None or (isinstance(taken, int) and taken > best_ms):
+                    best, source = data, "file"
+        return best, source
+
+    # -- ownership -----------------------------------------------------------------------
+
+    async def _take_over(self, sh: _Shard) -> None:
+        """Claim a shard: restore its newest snapshot, replay what the snapshot lacks."""
+        now = self.clock_ms()
+        data, source = self._resume_from(sh, now)
+        tracker: Tracker | None = None
+        if data is not None:
+            try:
+                tracker = Tracker.restore(self.site, data, self.config, sh.scope)
+            except SnapshotError as exc:
+                self.counters["bad_snapshots"] += 1
+                log.warning("cannot resume", extra={"shard": sh.index, "error": str(exc)})
+        if tracker is None:
+            tracker, source = Tracker(self.site, self.config), "empty"
+        else:
+            self.counters["takeovers"] += 1
+        if sh.meas is None:
+            sh.meas = self._subscribe_measurements(sh)
+        sh.owner_token = self.bus.declare_token(self.keys.alive("tracking", sh.group))
+        sh.claim.claimed()
+        sh.tracker = tracker
+        sh.received = sh.received_ms = None
+        self.counters["claims"] += 1
+        # the buffered reports each track has not applied yet, oldest first
+        buffered = self._decode([s for _, s in sh.buffer])
+        sh.buffer.clear()
+        tracks = tracker.lifecycle.tracks
+        replay = [
+            r for r in buffered if (t := tracks.get(r.vehicle)) is None or r.ts_ms > t.last_ms
+        ]
+        self.counters["replayed"] += len(replay)
+        log.info(
+            "shard claimed",
+            extra={
+                "shard": sh.index,
+                "resumed_from": source,
+                "tracks": len(tracks),
+                "replayed": len(replay),
+                "took_ms": self.clock_ms() - now,
+            },
+        )
+        await self._apply(tracker, replay)
+        await self.publish_snapshot(sh, self.clock_ms())
+
+    async def _step_down(self, sh: _Shard) -> None:
+        """Let a shard go to a better-ranked candidate, handing over a last snapshot."""
+        await self.publish_snapshot(sh, self.clock_ms())
+        if sh.owner_token is not None:
+            sh.owner_token.close()
+            sh.owner_token = None
+        sh.tracker = None
+        sh.claim.released()
+        self.counters["step_downs"] += 1
+        if not self.standby and sh.meas is not None:
+            sh.meas.close()
+            sh.meas = None
+        log.info("shard released", extra={"shard": sh.index})
+
+    # -- wiring --------------------------------------------------------------------------
+
+    def _pump(self, kind: EventKind, shard: int, sub: AsyncIterator[Any]) -> None:
+        async def pump() -> None:
+            async for item in sub:
+                self._events.put_nowait((kind, shard, item))
+
+        self._tasks.append(asyncio.create_task(pump()))
+
+    def _subscribe_measurements(self, sh: _Shard) -> Subscription[Sample]:
+        # deep queues: a refit of the channel or a burst stalls a tick, never drops a report
+        sub = self.bus.subscribe(self.keys.shard_measurements(sh.index), queue_size=self.queue_size)
+        self._closing.append(sub)
+        self._pump("meas", sh.index, sub)
+        return sub
+
+    def _declare(self, k: int) -> _Shard:
+        group = f"shard-{k}"
+        claim = Claim(self.candidate, self.clock_ms(), self.settle_ms)
+        sh = _Shard(k, f"{group}-of-{self.n_shards}", group, claim)
+        keys = self.keys
+        watches: list[tuple[EventKind, Subscription[Any]]] = [
+            ("owner", self.bus.watch_liveliness(keys.alive("tracking", group))),
+            ("candidate", self.bus.watch_liveliness(keys.candidates("tracking", group))),
+        ]
+        if self.standby:
+            snap = self.bus.subscribe(keys.snapshot("tracking", group), queue_size=4, local=False)
+            watches.append(("snapshot", snap))
+            sh.meas = self._subscribe_measurements(sh)
+        for kind, sub in watches:
+            self._closing.append(sub)
+            self._pump(kind, k, sub)
+        self._closing.append(
+            self.bus.declare_token(keys.candidate("tracking", group, self.candidate.chunk))
+        )
+        return sh
+
+    def _dispatch(self, kind: EventKind, k: int, item: Any, now_ms: int) -> None:
+        sh = self._shards[k]
+        if kind == "meas":
+            if sh.tracker is not None:
+                sh.batch.append(item)
+            else:
+                sh.buffer.append((now_ms, item))
+        elif kind == "snapshot":
+            self._received(sh, item.payload)
+        elif kind == "owner":
+            assert isinstance(item, LivelinessEvent)
+            sh.claim.owner(item.alive)
+        else:
+            assert isinstance(item, LivelinessEvent)
+            try:
+                who = Candidate.parse(parse_candidate(item.key).candidate)
+            except (KeySpaceError, ValueError):
+                self.counters["bad_candidates"] += 1
+                return
+            sh.claim.candidate(who, item.alive)
+
+    def _trim(self, sh: _Shard, now_ms: int) -> None:
+        horizon = now_ms - self.buffer_ms
+        while sh.buffer and sh.buffer[0][0] < horizon:
+            sh.buffer.popleft()
+            sh.dropped_buffer += 1
+
+    # -- stats ---------------------------------------------------------------------------
 
     def stats(self) -> dict[str, object]:
-        """What this instance did since it started: tracks, measurements, estimates, drops."""
+        """What this instance does and did since it started (module doc)."""
+        now = self.clock_ms()
+        owned = [k for k, sh in self._shards.items() if sh.tracker is not None]
+        trackers = [sh.tracker for sh in self._shards.values() if sh.tracker is not None]
+        tracker_counters: Counter[str] = Counter()
+        for t in trackers:
+            tracker_counters.update(t.counters)
+        ages: dict[str, int | None] = {}
+        for k, sh in self._shards.items():
+            taken = sh.published_ms if sh.tracker is not None else sh.received_ms
+            ages[str(k)] = None if taken is None else now - taken
         return {
             "instance": self.instance,
+            "candidate": self.candidate.chunk,
+            "role": "owner" if owned else "standby",
             "shards": list(self.shards),
-            "tracks": len(self.tracker.lifecycle.tracks),
-            "dropped_queue_full": sum(sub.dropped for sub in self._subs),
+            "owned": owned,
+            "standing_by": [k for k in self._shards if k not in owned],
+            "snapshot_age_ms": ages,
+            "takeovers": self.counters["takeovers"],
+            "tracks": sum(len(t.lifecycle.tracks) for t in trackers),
+            "buffered": sum(len(sh.buffer) for sh in self._shards.values()),
+            "dropped_queue_full": sum(
+                sh.meas.dropped for sh in self._shards.values() if sh.meas is not None
+            ),
             **dict(self.counters),
-            **dict(self.tracker.counters),
+            **dict(tracker_counters),
         }
 
     async def on_stats(self, query: Query) -> bytes:
         """``.../query/state/tracking/<instance>``: ``stats()`` as JSON."""
         return orjson.dumps([self.stats()])
 
+    # -- the loop ------------------------------------------------------------------------
+
+    async def _gather(self) -> list[tuple[EventKind, int, Any]]:
+        """The events of one tick: waits for one (a second at most), then to the tick's end."""
+        events = self._events
+        batch: list[tuple[EventKind, int, Any]] = []
+        if events.empty():
+            wait = 1.0
+            now = self.clock_ms()
+            left: float
+            for sh in self._shards.values():  # wake for a claim or a snapshot due
+                if sh.tracker is not None and sh.published_ms is not None:
+                    left = sh.published_ms + self.snapshot_ms - now
+                elif not sh.claim.owning and not sh.claim.settled(now):
+                    left = sh.claim.declared_ms + sh.claim.settle_ms - now
+                else:
+                    continue
+                wait = min(wait, max(left, 1) / 1000.0)
+            with contextlib.suppress(TimeoutError):
+                batch.append(await asyncio.wait_for(events.get(), wait))
+        # ticks on a fixed grid: a report waits for the next tick boundary (on average
+        # half a tick), not a whole tick after it arrived
+        loop = asyncio.get_running_loop()
+        tick = self.tick_ms / 1000.0
+        deadline = (math.floor(loop.time() / tick) + 1) * tick
+        while True:
+            while not events.empty():
+                batch.append(events.get_nowait())
+            rest = deadline - loop.time()
+            if rest <= 0:
+                break
+            try:
+                batch.append(await asyncio.wait_for(events.get(), rest))
+            except TimeoutError:
+                break
+        return batch
+
+    async def _tick(self, batch: Sequence[tuple[EventKind, int, Any]]) -> None:
+        now = self.clock_ms()
+        for kind, k, item in batch:
+            self._dispatch(kind, k, item, now)
+        for sh in self._shards.values():
+            decision = sh.claim.decide(now)
+            if decision == "claim":
+                await self._take_over(sh)
+            elif decision == "release":
+                await self._step_down(sh)
+            if sh.tracker is not None:
+                samples, sh.batch = sh.batch, []
+                await self._apply(sh.tracker, self._decode(samples))
+                if sh.published_ms is None or now - sh.published_ms >= self.snapshot_ms:
+                    await self.publish_snapshot(sh, now)
+            else:
+                sh.batch.clear()
+                self._trim(sh, now)
+
     async def run(self) -> None:
         """Serve until cancelled."""
-        # deep queues: a refit of the channel or a burst stalls a tick, never drops a report
-        subs = [
-            self.bus.subscribe(self.keys.shard_measurements(s), queue_size=self.queue_size)
-            for s in self.shards
-        ]
-        self._subs = subs
-        self._tokens = [
-            self.bus.declare_token(self.keys.alive("tracking", f"shard-{s}")) for s in self.shards
-        ]
+        self._shards = {k: self._declare(k) for k in self.shards}
         stats = self.bus.declare_queryable(
             self.keys.state("tracking", self.instance), self.on_stats
         )
-        queue: asyncio.Queue[Sample] = asyncio.Queue()
-
-        async def pump(sub: object) -> None:
-            async for sample in sub:  # type: ignore[attr-defined]
-                queue.put_nowait(sample)
-
-        pumps = [asyncio.create_task(pump(s)) for s in subs]
         last_housekeeping = self.clock_ms()
         try:
             while True:
-                batch: list[Sample] = []
-                if queue.empty():
-                    with contextlib.suppress(TimeoutError):  # wake once a second at least
-                        batch.append(await asyncio.wait_for(queue.get(), 1.0))
-                # ticks on a fixed grid: a report waits for the next tick boundary (on
-                # average half a tick), not a whole tick after it arrived
-                tick = self.tick_ms / 1000.0
-                now_s = asyncio.get_running_loop().time()
-                deadline = (math.floor(now_s / tick) + 1) * tick
-                while True:
-                    while not queue.empty():
-                        batch.append(queue.get_nowait())
-                    left = deadline - asyncio.get_running_loop().time()
-                    if left <= 0:
-                        break
-                    try:
-                        batch.append(await asyncio.wait_for(queue.get(), left))
-                    except TimeoutError:
-                        break
+                batch = await self._gather()
                 try:
-                    await self.step(batch)
+                    await self._tick(batch)
                     now = self.clock_ms()
                     if now - last_housekeeping >= 1000:
                         last_housekeeping = now
@@ -175,10 +471,11 @@ class TrackingService:
                     log.exception("tracking tick failed")
         finally:
             log.info("final stats", extra=self.stats())
-            for t in pumps:
+            for t in self._tasks:
                 t.cancel()
-            for s in subs:
-                s.close()
-            for tok in self._tokens:
-                tok.close()
+            for sh in self._shards.values():
+                if sh.owner_token is not None:
+                    sh.owner_token.close()
+            for handle in self._closing:
+                handle.close()
             stats.close()
