@@ -12,6 +12,9 @@ Every key lives under ``parkwise/<site>/``::
     zone/<zone>                       zone state (counts, status, trend)
     panel/<panel>                     what a guidance panel shows
     alive/<service>/<instance>        liveliness token of one service instance
+    alive/<service>-candidate/<group>/<candidate>
+                                      token of an instance wanting to own a group
+    snapshot/<service>/<group>        the group owner's state snapshot (tracking shards)
     query/state/<topic>[/<item>]      queryable: current state (e.g. zone/Z1, spot/*)
     query/guidance                    queryable: guidance (parameters in the selector)
     query/operator                    queryable: operator actions (close / reopen a spot)
@@ -43,6 +46,7 @@ from typing import NamedTuple
 __all__ = [
     "ROOT",
     "AliveKey",
+    "CandidateKey",
     "KeySpaceError",
     "MeasKey",
     "PanelKey",
@@ -56,6 +60,7 @@ __all__ = [
     "ZoneKey",
     "check_chunk",
     "parse_alive",
+    "parse_candidate",
     "parse_meas",
     "parse_occupancy_change",
     "parse_occupancy_report",
@@ -239,6 +244,32 @@ class SiteKeys:
         """Every liveliness token of the site, or of one service."""
         first = "*" if service is None else check_chunk(service, "service")
         return self._key("alive", first, "*")
+
+    def candidate(self, service: str, group: str, candidate: str) -> str:
+        """The token of an instance that wants to own a group (tracking, shard-0, its id).
+
+        ``alive/<service>-candidate/<group>/<candidate>``: outside ``alive_watch(service)``,
+        so a standby is not taken for an owner.
+        """
+        return self._key(
+            "alive",
+            check_chunk(f"{check_chunk(service, 'service')}-candidate", "service"),
+            check_chunk(group, "group"),
+            check_chunk(candidate, "candidate"),
+        )
+
+    def candidates(self, service: str, group: str) -> str:
+        """Every candidate token of one group of a service."""
+        return self._key(
+            "alive",
+            check_chunk(f"{check_chunk(service, 'service')}-candidate", "service"),
+            check_chunk(group, "group"),
+            "*",
+        )
+
+    def snapshot(self, service: str, group: str) -> str:
+        """Where the owner of a group publishes its state snapshot (tracking, shard-0)."""
+        return self._key("snapshot", check_chunk(service, "service"), check_chunk(group, "group"))
 
     # --- queryables -------------------------------------------------------------------
 
@@ -456,3 +487,21 @@ def parse_panel(key: str) -> PanelKey:
 def parse_alive(key: str) -> AliveKey:
     """Take a liveliness key back to ``(site, service, instance)``."""
     return AliveKey(*_split(key, "liveliness", ("alive", None, None)))
+
+
+class CandidateKey(NamedTuple):
+    """The parts of a candidate token's key (``service`` without ``-candidate``)."""
+
+    site: str
+    service: str
+    group: str
+    candidate: str
+
+
+def parse_candidate(key: str) -> CandidateKey:
+    """Take a candidate token's key back to ``(site, service, group, candidate)``."""
+    chunks = key.split("/") if isinstance(key, str) else []
+    if len(chunks) != 6 or not chunks[3].endswith("-candidate"):
+        raise KeySpaceError(f"not a candidate key: {key!r}")
+    site, service, group, candidate = _split(key, "candidate", ("alive", None, None, None))
+    return CandidateKey(site, service.removesuffix("-candidate"), group, candidate)

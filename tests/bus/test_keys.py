@@ -259,3 +259,25 @@ def test_selector_round_trip(params: dict[str, str]) -> None:
     key, parsed = keys.parse_selector(keys.selector(SITE.guidance(), params))
     assert key == SITE.guidance()
     assert parsed == params
+
+
+def test_candidate_and_snapshot_keys_stay_apart_from_the_owner_tokens() -> None:
+    cand = SITE.candidate("tracking", "shard-0", "1765533600000-ab12cd34-tracking-0")
+    assert cand == (
+        "parkwise/uab-campus/alive/tracking-candidate/shard-0/1765533600000-ab12cd34-tracking-0"
+    )
+    assert intersects(SITE.candidates("tracking", "shard-0"), cand)
+    assert not intersects(SITE.candidates("tracking", "shard-1"), cand)
+    assert not intersects(SITE.alive_watch("tracking"), cand)  # a standby is not an owner
+    assert not intersects(SITE.alive_watch(), cand)
+    assert keys.parse_candidate(cand) == keys.CandidateKey(
+        "uab-campus", "tracking", "shard-0", "1765533600000-ab12cd34-tracking-0"
+    )
+    for bad in [SITE.alive("tracking", "shard-0"), SITE.track("car-1"), cand + "/x"]:
+        with pytest.raises(KeySpaceError):
+            keys.parse_candidate(bad)
+    assert SITE.snapshot("tracking", "shard-0") == "parkwise/uab-campus/snapshot/tracking/shard-0"
+    check_key(SITE.snapshot("tracking", "shard-0"))
+    check_key_expr(SITE.candidates("tracking", "shard-0"))
+    with pytest.raises(KeySpaceError):
+        SITE.candidate("tracking", "shard-0", "a/b")
