@@ -325,9 +325,37 @@ def tracking(
             help="Refit the radio channel from live reports (off for a surveyed site)",
         ),
     ] = True,
+    instance: Annotated[
+        str | None,
+        typer.Option(
+            help="Instance name (stats at query/state/tracking/NAME); default tracking-<shards>."
+            " Give each instance of the same shards its own"
+        ),
+    ] = None,
+    standby: Annotated[
+        bool,
+        typer.Option(
+            "--standby/--no-standby",
+            help="While another instance owns a shard, keep its snapshots and recent reports"
+            " to take over without a gap (--no-standby: resume from --state-dir only)",
+        ),
+    ] = True,
+    state_dir: Annotated[
+        Path | None,
+        typer.Option(help="Write each owned shard's snapshot here; resume from it at start"),
+    ] = None,
+    snapshot_ms: Annotated[
+        int, typer.Option(min=10, max=60_000, help="Snapshot period of an owned shard")
+    ] = 500,
+    settle_ms: Annotated[
+        int,
+        typer.Option(
+            min=0, max=60_000, help="Watch the other candidates this long before claiming"
+        ),
+    ] = 500,
     connect: ConnectOpt = None,
 ) -> None:
-    """A tracking instance: one IMM / road tracker per vehicle of its shards."""
+    """A tracking instance: one IMM / road tracker per vehicle of the shards it owns."""
     from services.runtime import configure_logging, serve
     from services.tracking.service import TrackingService
     from services.tracking.tracker import TrackerConfig
@@ -343,7 +371,11 @@ def tracking(
             n_shards=shards,
             config=TrackerConfig(self_calibrate=self_calibrate),
             tick_ms=tick_ms,
-            instance=f"tracking-{'-'.join(map(str, shard))}",
+            instance=instance or f"tracking-{'-'.join(map(str, shard))}",
+            standby=standby,
+            state_dir=state_dir,
+            snapshot_ms=snapshot_ms,
+            settle_ms=settle_ms,
         ).run()
 
     raise typer.Exit(serve("tracking", main, _bus_settings(connect)))
