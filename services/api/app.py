@@ -5,6 +5,13 @@ it is given, for tests), follows the bus (``LiveState``) and runs the WebSocket
 heartbeat. The process keeps no state of its own beyond that cache: reads of spots,
 zones, panels, sensors, history and guidance are answered by the parking service's
 queryables, reject counts by the gateway's, so replicas behind a load balancer agree.
+
+Its own session the API opens as every service does (``services.runtime.open_bus``):
+with no router yet it waits for one, until a stop signal. When the router goes away the
+WebSocket clients stay connected and keep their heartbeats; when parking is reachable
+again (``LiveState.on_parking_back``) each zone, panel and ``all`` topic gets a fresh
+snapshot, asked of parking once per topic, so a client that missed changes meanwhile
+catches up without waiting for the next one.
 """
 
 from __future__ import annotations
@@ -12,6 +19,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import signal
+import threading
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable, MutableMapping
 from contextlib import asynccontextmanager
@@ -161,14 +170,27 @@ def create_app(
         own_bus = bus is None
         if bus is not None:
             the_bus = bus
-        elif bus_factory is not None:
-            the_bus = await bus_factory()
         else:
-            from services.bus import BusSettings
-            from services.bus.zenoh_bus import ZenohBus
+            opened = await _open_own_bus(bus_factory)
+            if opened is None:
+                # stopped while waiting: uvicorn exits as after any stop (a failed startup
+                # would exit with status 3), and nothing is left to close
+                log.info("api stopped before the bus opened")
+                yield
+                return
+            the_bus = opened
 
-            the_bus = await ZenohBus.open(BusSettings())
-        live = LiveState(the_bus, keys, hub, metrics, settings.vehicle_max_age_s)
+        async def refresh_clients() -> None:
+            await _refresh_snapshots(app, hub)
+
+        live = LiveState(
+            the_bus,
+            keys,
+            hub,
+            metrics,
+            settings.vehicle_max_age_s,
+            on_parking_back=refresh_clients,
+        )
         app.state.bus = the_bus
         app.state.live = live
         live.start()
@@ -246,6 +268,66 @@ def create_app(
     if static is not None and Path(static).is_dir():
         app.mount("/", StaticFiles(directory=static, html=True), name="web")
     return app
+
+
+async def _open_own_bus(factory: Callable[[], Awaitable[Bus]] | None) -> Bus | None:
+    """The API's own session, waiting for the router (None if stopped while waiting).
+
+    uvicorn's signal handlers only flag the server, which waits for this startup to end;
+    so while waiting, SIGINT/SIGTERM also end the wait (uvicorn's handler still runs).
+    """
+    from services.runtime import open_bus
+
+    if factory is None:
+        from services.bus import BusSettings
+        from services.bus.zenoh_bus import ZenohBus
+
+        bus_settings = BusSettings()
+
+        async def default_factory() -> Bus:
+            return await ZenohBus.open(bus_settings)
+
+        factory = default_factory
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    previous: dict[int, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            before = signal.getsignal(sig)
+
+            def chained(signum: int, frame: Any, before: Any = before) -> None:
+                loop.call_soon_threadsafe(stop.set)
+                if callable(before):
+                    before(signum, frame)
+
+            previous[sig] = before
+            signal.signal(sig, chained)
+    try:
+        return await open_bus(factory, stop, log)
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler)
+
+
+async def _refresh_snapshots(app: FastAPI, hub: Hub) -> None:
+    """A fresh snapshot of every zone, panel and ``all`` topic to its clients, one ask each."""
+    from services.api.hub import Client
+    from services.api.ws import _snapshot
+
+    topics = {
+        t for c in hub.clients for t in c.topics if t.partition(":")[0] in ("zone", "panel", "all")
+    }
+    for topic in sorted(topics):
+        members = hub.subscribers([topic])
+        if not members:
+            continue
+        collector = Client(next(iter(members)).principal, queue_size=1_000_000)
+        await _snapshot(app, collector, topic)
+        frames = list(collector.queue)
+        for c in hub.subscribers([topic]):
+            for f in frames:
+                c.offer(f)
+    log.info("snapshots refreshed", extra={"topics": len(topics)})
 
 
 def _pid() -> int:

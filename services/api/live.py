@@ -6,6 +6,13 @@ the hub's topics. The latest estimate of each vehicle, with a short trail, is ke
 REST reads and for the snapshot a new subscriber gets; everything else is asked of its
 owner (parking, gateway) when needed. That cache is rebuilt from the bus after a restart,
 so any number of API replicas can serve the same site.
+
+Across a router restart the subscriptions come back by themselves (Zenoh re-declares
+them), but the changes published while this process was cut off are gone. The parking
+service's liveliness token tells when that may have happened: it goes away when the link
+to the router (or parking) is lost, and comes back with it. Each time it comes back
+``on_parking_back`` runs (the app sends every client a fresh snapshot of its zone and
+panel topics), once parking's state queryables are reachable again.
 """
 
 from __future__ import annotations
@@ -15,13 +22,14 @@ import contextlib
 import logging
 import time
 from collections import deque
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 
 import orjson
 
 from services.api.hub import Hub
 from services.api.metrics import ApiMetrics
-from services.bus import Bus, Sample, Subscription
+from services.bus import Bus, LivelinessEvent, Sample, Subscription
 from shared.keys import SiteKeys
 
 __all__ = ["LiveState", "VehicleEntry"]
@@ -46,9 +54,19 @@ class LiveState:
     """The bus subscriptions of one API process."""
 
     def __init__(
-        self, bus: Bus, keys: SiteKeys, hub: Hub, metrics: ApiMetrics, max_age_s: float
+        self,
+        bus: Bus,
+        keys: SiteKeys,
+        hub: Hub,
+        metrics: ApiMetrics,
+        max_age_s: float,
+        on_parking_back: Callable[[], Awaitable[None]] | None = None,
     ) -> None:
         self.bus = bus
+        self.on_parking_back = on_parking_back
+        self.parking_alive = False
+        self.parking_returns = 0  # how many times parking's token came back (start included)
+        self._watch: Subscription[LivelinessEvent] | None = None
         self.keys = keys
         self.hub = hub
         self.metrics = metrics
@@ -74,6 +92,8 @@ class LiveState:
             self._subs.append(sub)
             self._tasks.append(asyncio.create_task(self._consume(kind, sub, handler)))
         self._tasks.append(asyncio.create_task(self._expire()))
+        self._watch = self.bus.watch_liveliness(k.alive_watch("parking"))
+        self._tasks.append(asyncio.create_task(self._follow_parking(self._watch)))
 
     async def stop(self) -> None:
         for t in self._tasks:
@@ -83,8 +103,38 @@ class LiveState:
                 await t
         for s in self._subs:
             s.close()
+        if self._watch is not None:
+            self._watch.close()
+            self._watch = None
         self._tasks.clear()
         self._subs.clear()
+
+    async def _follow_parking(self, watch: Subscription[LivelinessEvent]) -> None:
+        """Parking's tokens: from none to one is a return, after which ``on_parking_back``."""
+        alive: set[str] = set()
+        async for event in watch:
+            if not event.alive:
+                alive.discard(event.key)
+                self.parking_alive = bool(alive)
+                if not alive:
+                    log.warning("parking unreachable", extra={"key": event.key})
+                continue
+            back = not alive
+            alive.add(event.key)
+            self.parking_alive = True
+            if not back:
+                continue
+            self.parking_returns += 1
+            if self.parking_returns > 1:
+                log.info("parking reachable again", extra={"returns": self.parking_returns})
+            if self.on_parking_back is None:
+                continue
+            try:
+                # its queryables are declared with its token, but may reach us just after it
+                await self.bus.wait_for_queryables(self.keys.state("zones"), timeout_s=2.0)
+                await self.on_parking_back()
+            except Exception:  # a failed refresh must not stop the watch
+                log.exception("refreshing the clients after parking came back failed")
 
     async def _consume(self, kind: str, sub: Subscription[Sample], handler: object) -> None:
         counter, bad = self._in[kind], self._bad[kind]

@@ -15,7 +15,28 @@ endpoints that are not ``<protocol>/<address>``.
 
 ``to_config_dict()`` is the whole Zenoh configuration as plain data, one entry per block
 that ``to_zenoh_config()`` inserts (Zenoh rejects a sub-key of an unset block, so whole
-objects are inserted, as JSON5 text).
+objects are inserted, as JSON5 text; ``transport/link/tx`` always exists, so its two keys
+are set one by one and its other defaults stay).
+
+Losing the router, and getting it back (measured with real processes, a router killed
+with SIGKILL and restarted on its port; ``parkwise bench faults``, ``router_restart``):
+
+- A dead router's TCP connections are closed by its kernel: every client knows at once.
+  It then dials again after ``reconnect_initial_s``, doubling the wait up to
+  ``reconnect_max_s`` (Zenoh's ``connect/retry``), so it is back at most about
+  ``reconnect_max_s`` after the router listens again (0.25 to 1 s: about 0.25 s measured
+  for every service after 2.5 s down). Zenoh then re-declares by itself every
+  subscriber, queryable and liveliness token of the session; what was published while
+  the link was down is lost.
+- A router that goes silent without closing (a frozen process, a lost host or network)
+  is noticed only when its lease expires: ``lease_s`` is the lease a node announces to
+  the other end of each of its links (``transport/link/tx/lease``, a keep-alive every
+  quarter of it), so the router's own setting decides how soon its clients give up on
+  it, and a client's how soon the router drops the client's tokens. 3 s instead of
+  Zenoh's 10 s.
+- At start a client waits for its router at most ``open_timeout_s`` (dialling with the
+  same backoff), then ``open`` fails; ``services.runtime.serve`` and the API try again
+  until stopped, so a service started before its router waits for it.
 """
 
 from __future__ import annotations
@@ -54,6 +75,7 @@ class BusSettings(BaseSettings):
     open_timeout_s: float = Field(default=5.0, gt=0, le=3600)
     reconnect_initial_s: float = Field(default=0.25, gt=0, le=60)
     reconnect_max_s: float = Field(default=1.0, gt=0, le=600)
+    lease_s: float = Field(default=3.0, ge=0.5, le=3600)
     query_timeout_s: float = Field(default=3.0, gt=0, le=3600)
     queue_size: int = Field(default=1024, ge=1, le=10_000_000)
 
@@ -116,6 +138,8 @@ class BusSettings(BaseSettings):
             },
             "listen": {"endpoints": list(self.listen)},
             "scouting/multicast": {"enabled": self.multicast_scouting},
+            "transport/link/tx/lease": round(self.lease_s * 1000),
+            "transport/link/tx/keep_alive": 4,
         }
         usrpwd: dict[str, str] = {}
         if self.user is not None and self.password is not None:

@@ -109,6 +109,44 @@ def _track_session(session: Any) -> None:
         _open_sessions.add(session)
 
 
+async def _open_session(config: Any) -> Any:
+    """``zenoh.open(config)`` in a daemon thread; a session nobody awaits any more is closed.
+
+    Not ``asyncio.to_thread``: a client waiting for an absent router blocks its thread for
+    up to ``open_timeout_s``, and the default executor's threads are joined when the loop
+    shuts down, which would hold up a service stopped while it waits.
+    """
+    loop = asyncio.get_running_loop()
+    future: asyncio.Future[Any] = loop.create_future()
+
+    def settle(session: Any, error: BaseException | None) -> None:  # on the loop
+        if future.cancelled():
+            if session is not None:
+                with contextlib.suppress(zenoh.ZError):
+                    session.close()
+        elif error is not None:
+            future.set_exception(error)
+        else:
+            future.set_result(session)
+
+    def attempt() -> None:  # its own thread
+        session: Any = None
+        error: BaseException | None = None
+        try:
+            session = zenoh.open(config)
+        except BaseException as exc:  # handed to the awaiting task
+            error = exc
+        try:
+            loop.call_soon_threadsafe(settle, session, error)
+        except RuntimeError:  # the loop is closed: nobody will take the session
+            if session is not None:
+                with contextlib.suppress(zenoh.ZError):
+                    session.close()
+
+    threading.Thread(target=attempt, name="zenoh-open", daemon=True).start()
+    return await future
+
+
 def _convert_reply(reply: Any) -> Reply | None:
     """A Zenoh reply as a ``Reply``; None for Zenoh's own timeout marker (worker thread)."""
     ok = reply.ok
@@ -148,10 +186,14 @@ class ZenohBus:
 
     @classmethod
     async def open(cls, settings: BusSettings) -> ZenohBus:
-        """Open a session as ``settings`` say (off the loop: it may wait for the router)."""
+        """Open a session as ``settings`` say (off the loop: it may wait for the router).
+
+        A client waits up to ``open_timeout_s`` for its router, then ``BusConnectError``.
+        Cancelling the wait is safe: the session, if it opens after all, is closed.
+        """
         config = settings.to_zenoh_config()
         try:
-            session = await asyncio.to_thread(zenoh.open, config)
+            session = await _open_session(config)
         except zenoh.ZError as exc:
             raise BusConnectError(
                 f"cannot open a {settings.mode} session (connect={settings.connect}, "

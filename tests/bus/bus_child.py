@@ -13,6 +13,8 @@ Roles:
 - ``ticker``: publish an RssiReport every ``--period`` seconds forever, ``seq`` counting.
 - ``leak``: open a bus with subscribers and return without closing it (the process must
   still exit).
+- ``serve``: a service run by ``services.runtime.serve`` (which waits for the router if it
+  is not up yet), holding a token on ``--key`` until SIGTERM; its exit status is serve's.
 
 Each prints ``READY`` once its declarations are made, and exits 0 when stdin closes.
 """
@@ -27,7 +29,7 @@ import time
 
 import orjson
 
-from services.bus.base import Query, QueryRefused
+from services.bus.base import Bus, Query, QueryRefused
 from services.bus.settings import BusSettings
 from services.bus.zenoh_bus import ZenohBus
 from shared.contracts import RssiReading, RssiReport, encode
@@ -117,15 +119,34 @@ async def tick(bus: ZenohBus, key: str, period: float) -> None:
         await asyncio.sleep(period)
 
 
+def serve_token(args: argparse.Namespace) -> int:
+    """The ``serve`` role: a token held by a service that ``serve`` runs."""
+    from services.runtime import configure_logging, serve
+
+    async def main(bus: Bus) -> None:
+        with bus.declare_token(args.key):
+            say("READY")
+            await asyncio.Event().wait()
+
+    configure_logging("child")
+    settings = BusSettings(mode="client", connect=[args.connect], open_timeout_s=1)
+    return serve("child", main, settings)
+
+
 def main() -> int:
     """Parse the arguments and run the role."""
     parser = argparse.ArgumentParser()
-    parser.add_argument("role", choices=["publish", "queryable", "token", "ticker", "leak"])
+    parser.add_argument(
+        "role", choices=["publish", "queryable", "token", "ticker", "leak", "serve"]
+    )
     parser.add_argument("--connect", required=True)
     parser.add_argument("--key", required=True)
     parser.add_argument("--count", type=int, default=1000)
     parser.add_argument("--period", type=float, default=0.02)
-    return asyncio.run(run(parser.parse_args()))
+    args = parser.parse_args()
+    if args.role == "serve":
+        return serve_token(args)
+    return asyncio.run(run(args))
 
 
 if __name__ == "__main__":

@@ -28,7 +28,7 @@ import pytest
 import zenoh
 from pydantic import SecretStr, ValidationError
 
-from services.bus.base import BusConfigError, BusConnectError, Sample
+from services.bus.base import BusConfigError, BusConnectError, BusError, Sample
 from services.bus.router import run_router
 from services.bus.settings import BusSettings
 from services.bus.zenoh_bus import ZenohBus
@@ -298,6 +298,73 @@ def test_a_client_reconnects_after_the_router_restarts(
     run(body())
 
 
+def test_tokens_queryables_and_subscribers_come_back_after_the_router_restarts(
+    router: Router, spawn: Callable[..., Child]
+) -> None:
+    token_key = KEYS.alive("parking", "0")
+    query_key = KEYS.state("site")
+
+    async def answers(bus: ZenohBus) -> bool:
+        try:
+            return any(r.ok for r in await bus.query(query_key, timeout_s=0.5))
+        except BusError:
+            return False
+
+    async def body() -> None:
+        holder = spawn(*child_args("token", router, token_key))
+        answerer = spawn(*child_args("queryable", router, query_key))
+        await holder.aexpect("READY")
+        await answerer.aexpect("READY")
+        async with await ZenohBus.open(router.client()) as bus:
+            watch = bus.watch_liveliness(KEYS.alive_watch())
+            assert await asyncio.wait_for(watch.recv(), WAIT_S) == (token_key, True)
+            assert await answers(bus)
+            await asyncio.to_thread(router.child.kill)
+            assert await asyncio.wait_for(watch.recv(), WAIT_S) == (token_key, False)
+            assert not await answers(bus)
+            await asyncio.sleep(1.0)
+            await asyncio.to_thread(router.start)
+            back = time.monotonic()
+            assert await asyncio.wait_for(watch.recv(), 5.0) == (token_key, True)
+            token_s = time.monotonic() - back
+            while not await answers(bus):
+                assert time.monotonic() - back < 5.0, "the queryable did not come back"
+                await asyncio.sleep(0.05)
+            print(f"token back {token_s:.2f} s, queryable {time.monotonic() - back:.2f} s")
+
+    run(body())
+
+
+def test_a_service_started_before_its_router_waits_for_it(spawn: Callable[..., Child]) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    key = KEYS.alive("gateway", "0")
+    service = spawn("-m", "tests.bus.bus_child", "serve", "--connect", endpoint, "--key", key)
+    wait_for(lambda: "cannot reach the router" in service.stderr(), WAIT_S, "a retry warning")
+    assert service.proc.poll() is None
+    spawn("-m", "services.bus.router", "--listen", endpoint)
+    service.expect("READY")
+
+    async def body() -> None:
+        async with await ZenohBus.open(BusSettings(connect=[endpoint])) as bus:
+            watch = bus.watch_liveliness(KEYS.alive_watch())
+            assert await asyncio.wait_for(watch.recv(), WAIT_S) == (key, True)
+
+    run(body())
+    service.proc.send_signal(signal.SIGTERM)
+    assert service.proc.wait(WAIT_S) == 0, service.stderr()
+
+
+def test_a_service_waiting_for_its_router_stops_on_a_signal(spawn: Callable[..., Child]) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    service = spawn("-m", "tests.bus.bus_child", "serve", "--connect", endpoint, "--key", "itest/k")
+    wait_for(lambda: "cannot reach the router" in service.stderr(), WAIT_S, "a retry warning")
+    stopped = time.monotonic()
+    service.proc.send_signal(signal.SIGTERM)
+    assert service.proc.wait(WAIT_S) == 0, service.stderr()
+    assert time.monotonic() - stopped < 2.0  # not held up by the attempt under way
+    assert "stopped before the bus opened" in service.stderr()
+
+
 def test_a_process_that_leaves_its_bus_open_still_exits(
     router: Router, spawn: Callable[..., Child]
 ) -> None:
@@ -467,6 +534,7 @@ def test_settings_come_from_the_environment(monkeypatch: pytest.MonkeyPatch) -> 
         ({"queue_size": 0}, "queue_size"),
         ({"open_timeout_s": 0}, "open_timeout_s"),
         ({"reconnect_initial_s": 5, "reconnect_max_s": 1}, "must not exceed"),
+        ({"lease_s": 0.1}, "lease_s"),
         ({"conect": ["tcp/127.0.0.1:7447"]}, "conect"),
     ],
 )
@@ -489,6 +557,15 @@ def test_settings_build_a_zenoh_config() -> None:
     assert orjson.loads(config.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
     assert orjson.loads(config.get_json("connect/timeout_ms")) == 2000
     assert orjson.loads(config.get_json("scouting/multicast/enabled")) is False
+    assert orjson.loads(config.get_json("transport/link/tx/lease")) == 3000
+    assert orjson.loads(config.get_json("transport/link/tx/keep_alive")) == 4
+    assert orjson.loads(config.get_json("connect/retry")) == {
+        "period_init_ms": 250,
+        "period_max_ms": 1000,
+        "period_increase_factor": 2.0,
+    }
+    # the rest of the tx block keeps Zenoh's defaults
+    assert orjson.loads(config.get_json("transport/link/tx/batch_size")) == 65535
     assert orjson.loads(config.get_json("transport/auth/usrpwd/user")) == "r"
 
 
