@@ -4,7 +4,11 @@ For every message under ``parkwise/<site>/field/**``:
 
 - an accepted RSSI report is published, unchanged, on the measurement key of its vehicle's
   tracking shard (``shard_of(vehicle, shards)``);
-- an accepted occupancy report is published on the occupancy-change key of its sensor;
+- an accepted occupancy report is numbered in the gateway's journal (``gateway.journal``)
+  and published as an ``OccupancyEntry`` on the occupancy-change key of its sensor; once a
+  second the journal head goes out on ``.../journal/<instance>`` and
+  ``.../query/journal/<instance>`` answers with the entries after a given number, so that
+  the parking service recovers whatever a restart or a lost link made it miss;
 - a refused message is published as a ``Reject`` on ``.../reject/<kind>/<reason>`` and
   counted by reason. Nothing a field device sends can stop the loop: every message is
   handled on its own and an unexpected error is logged, counted and survived.
@@ -16,6 +20,8 @@ kind and reason) and the most recent refusals.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import logging
 import re
 import time
@@ -25,9 +31,10 @@ from typing import Any
 
 import orjson
 
+from gateway.journal import Journal, entry_bytes, page_bytes
 from gateway.validation import FieldValidator, GatewayLimits, Refusal
-from services.bus import Bus, Query
-from shared.contracts import Reject, encode
+from services.bus import Bus, Query, QueryRefused
+from shared.contracts import JournalHead, Reject, encode
 from shared.keys import KeySpaceError, SiteKeys, parse_occupancy_report, parse_rssi_report
 from shared.site import Site
 
@@ -61,6 +68,8 @@ class GatewayService:
         clock_ms: Callable[[], int] = _wall_ms,
         queue_size: int = 200_000,
         instance: str = "0",
+        journal_capacity: int = 200_000,
+        heartbeat_ms: int = 1_000,
     ) -> None:
         if shards < 1:
             raise ValueError("shards must be >= 1")
@@ -80,6 +89,8 @@ class GatewayService:
         self.started_ms = clock_ms()
         self.recent: deque[Reject] = deque(maxlen=100)
         self.refused: Counter[tuple[str, str]] = Counter()
+        self.journal = Journal(self.started_ms, journal_capacity)
+        self.heartbeat_ms = heartbeat_ms
 
     async def handle(self, key: str, payload: bytes) -> bool:
         """Handle one field message; whether it was accepted."""
@@ -106,7 +117,9 @@ class GatewayService:
                 if isinstance(out_o, Refusal):
                     await self._reject(out_o, key, payload, sensor, now)
                     return False
-                await self.bus.publish(self.keys.occupancy_change(out_o.sensor), payload)
+                n = self.journal.append(out_o.sensor, payload)
+                entry = entry_bytes(self.instance, self.journal.epoch, n, payload)
+                await self.bus.publish(self.keys.occupancy_change(out_o.sensor), entry)
                 return True
             self.counters["ignored_keys"] += 1
             return False
@@ -169,6 +182,34 @@ class GatewayService:
             ]
         )
 
+    def head(self) -> bytes:
+        """The journal head as a ``JournalHead`` heartbeat."""
+        return encode(
+            JournalHead(
+                gateway=self.instance,
+                epoch=self.journal.epoch,
+                head=self.journal.head,
+                ts_ms=self.clock_ms(),
+            )
+        )
+
+    async def on_journal(self, query: Query) -> bytes:
+        """``.../query/journal/<instance>?after=N;epoch=E;limit=L``: a ``JournalPage``."""
+        try:
+            after = int(query.params.get("after", "0"))
+            epoch = int(query.params["epoch"]) if "epoch" in query.params else None
+            limit = min(int(query.params.get("limit", "5000")), 50_000)
+        except ValueError as exc:
+            raise QueryRefused(b'{"error": "after, epoch and limit must be integers"}') from exc
+        self.counters["journal_queries"] += 1
+        return page_bytes(self.instance, self.journal.after(after, epoch, limit))
+
+    async def _heartbeats(self) -> None:
+        key = self.keys.journal_head(self.instance)
+        while True:
+            await self.bus.publish(key, self.head())
+            await asyncio.sleep(self.heartbeat_ms / 1000)
+
     async def run(self) -> None:
         """Consume the site's field reports until the subscription ends."""
         try:
@@ -183,18 +224,28 @@ class GatewayService:
         with (
             self.bus.declare_token(self.keys.alive("gateway", self.instance)),
             self.bus.declare_queryable(self.keys.state_queryable("rejects"), self.on_rejects),
+            self.bus.declare_queryable(self.keys.journal_query(self.instance), self.on_journal),
             self.bus.subscribe(
                 self.keys.field_reports(), local=False, queue_size=self.queue_size
             ) as samples,
         ):
             self._subscription = samples
-            async for sample in samples:
-                now = self.clock_ms()
-                if now - self._last_stats_ms >= 10_000:
-                    self._last_stats_ms = now
-                    log.info("stats", extra=dict(self.counters))
-                try:
-                    await self.handle(sample.key, bytes(sample.payload))
-                except Exception:  # a bug must not stop the door for field data
-                    self.counters["internal_errors"] += 1
-                    log.exception("gateway failed on a message", extra={"key": sample.key})
+            heartbeats = asyncio.create_task(self._heartbeats())
+            try:
+                await self._consume(samples)
+            finally:
+                heartbeats.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await heartbeats
+
+    async def _consume(self, samples: Any) -> None:
+        async for sample in samples:
+            now = self.clock_ms()
+            if now - self._last_stats_ms >= 10_000:
+                self._last_stats_ms = now
+                log.info("stats", extra=dict(self.counters))
+            try:
+                await self.handle(sample.key, bytes(sample.payload))
+            except Exception:  # a bug must not stop the door for field data
+                self.counters["internal_errors"] += 1
+                log.exception("gateway failed on a message", extra={"key": sample.key})

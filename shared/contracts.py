@@ -29,6 +29,9 @@ __all__ = [
     "ContractError",
     "GroundTruth",
     "GuidanceAnswer",
+    "JournalHead",
+    "JournalPage",
+    "OccupancyEntry",
     "OccupancyReport",
     "PanelState",
     "Reject",
@@ -299,6 +302,50 @@ class GuidanceAnswer(_Contract):
     route_latlon: tuple[tuple[float, float], ...]
     roads: tuple[Identifier, ...]
     hold_expires_ms: EpochMs | None
+
+
+class OccupancyEntry(_Contract):
+    """An accepted occupancy report as the gateway publishes it: numbered in its journal.
+
+    ``epoch`` names one run of gateway ``gateway`` (it changes when the gateway restarts);
+    ``n`` counts the reports that run accepted, from 1, without gaps, so a consumer that
+    sees ``n`` jump knows how many it missed and asks the gateway's journal for them.
+    """
+
+    v: Literal[1] = 1
+    gateway: Identifier
+    epoch: EpochMs
+    n: Annotated[int, Strict(), Field(ge=1, lt=2**63)]
+    report: OccupancyReport
+
+
+class JournalHead(_Contract):
+    """A gateway's heartbeat: the newest entry of its journal (0 before any)."""
+
+    v: Literal[1] = 1
+    gateway: Identifier
+    epoch: EpochMs
+    head: Annotated[int, Strict(), Field(ge=0, lt=2**63)]
+    ts_ms: EpochMs
+
+
+class JournalPage(_Contract):
+    """A gateway's answer to a journal query: the entries after ``after``, in order.
+
+    ``complete`` says whether ``entries`` is every entry after ``after`` (up to ``head``,
+    or up to the last one given when ``more``); when the journal no longer holds them all
+    (evicted, or ``after`` belongs to another epoch) it is false and ``entries`` is the
+    newest entry of each sensor reported since, which gives the current state of every
+    spot but not the intermediate changes.
+    """
+
+    v: Literal[1] = 1
+    gateway: Identifier
+    epoch: EpochMs
+    head: Annotated[int, Strict(), Field(ge=0, lt=2**63)]
+    complete: StrictBool
+    more: StrictBool
+    entries: tuple[OccupancyEntry, ...]
 
 
 def encode(message: BaseModel) -> bytes:

@@ -5,7 +5,8 @@ Every key lives under ``parkwise/<site>/``::
     field/rssi/<station>              RssiReport from a vehicle's base station (gateway input)
     field/occupancy/<sensor>          OccupancyReport from a spot sensor (gateway input)
     meas/<shard>/<vehicle>            an accepted RssiReport; shard = shard_of(vehicle, n)
-    occupancy/<sensor>                an accepted occupancy change
+    occupancy/<sensor>                an accepted occupancy report (OccupancyEntry)
+    journal/<gateway>                 a gateway's journal head (JournalHead heartbeat)
     reject/<source>/<reason>          a refused field message; source is rssi or occupancy
     track/<vehicle>                   TrackEstimate
     spot/<spot>                       spot state
@@ -18,6 +19,7 @@ Every key lives under ``parkwise/<site>/``::
     query/state/<topic>[/<item>]      queryable: current state (e.g. zone/Z1, spot/*)
     query/guidance                    queryable: guidance (parameters in the selector)
     query/operator                    queryable: operator actions (close / reopen a spot)
+    query/journal/<gateway>           queryable: a gateway's journal (entries after n)
 
 Concrete keys are built by ``SiteKeys`` methods named after the thing; subscription
 expressions by the plural methods (``tracks()``, ``shard_measurements(k)``, ...). Parsers
@@ -180,6 +182,18 @@ class SiteKeys:
     def occupancy_changes(self) -> str:
         """Every accepted occupancy change."""
         return self._key("occupancy", "*")
+
+    def journal_head(self, gateway: str) -> str:
+        """Where a gateway publishes the head of its occupancy journal (a heartbeat)."""
+        return self._key("journal", check_chunk(gateway, "gateway"))
+
+    def journal_heads(self) -> str:
+        """The journal heads of every gateway."""
+        return self._key("journal", "*")
+
+    def journal_query(self, gateway: str) -> str:
+        """The queryable of a gateway's journal (``after``, ``epoch``, ``limit``, ``latest``)."""
+        return self._key("query", "journal", check_chunk(gateway, "gateway"))
 
     def reject(self, source: str, reason: str) -> str:
         """Where the gateway publishes a refused message (source: rssi or occupancy)."""

@@ -68,9 +68,17 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from gateway.journal import report_bytes
 from gateway.validation import GatewayLimits, Reason
 from services.bus import BusSettings, Sample, Subscription
-from shared.contracts import ContractError, OccupancyReport, Reject, RssiReport, validate
+from shared.contracts import (
+    ContractError,
+    OccupancyEntry,
+    OccupancyReport,
+    Reject,
+    RssiReport,
+    validate,
+)
 from shared.keys import SiteKeys, parse_meas, parse_occupancy_change, shard_of
 from shared.site import load_site
 
@@ -1390,7 +1398,9 @@ async def _storm(
             got_rejects.append(Reject.model_validate_json(s.payload))
         dropped = rejects.dropped + meas.dropped + occs.dropped
         if accepts_after:  # the probes must be among the outputs, as valid reports
-            payloads = {o.payload for o in outputs}
+            payloads = {
+                o.payload if "/meas/" in o.key else report_bytes(o.payload) for o in outputs
+            }
             accepts_after = all(p.payload in payloads for p in probe)
         return _Outcome(
             sent_bad,
@@ -1440,7 +1450,7 @@ def _tally(out: _Outcome) -> dict[str, Any]:
                     "items": names.get(g, [])[:3],
                 }
             )
-    delivered: Counter[bytes] = Counter(s.payload for s in out.outputs)
+    delivered: Counter[bytes] = Counter()
     misrouted = 0
     for s in out.outputs:
         try:
@@ -1448,9 +1458,12 @@ def _tally(out: _Outcome) -> dict[str, Any]:
                 _, shard, vehicle = parse_meas(s.key)
                 report = RssiReport.model_validate_json(s.payload)
                 misrouted += shard != shard_of(report.vehicle, SHARDS) or vehicle != report.vehicle
+                delivered[s.payload] += 1
             else:
                 sensor = parse_occupancy_change(s.key).sensor
-                misrouted += OccupancyReport.model_validate_json(s.payload).sensor != sensor
+                entry = OccupancyEntry.model_validate_json(s.payload)
+                misrouted += entry.report.sensor != sensor
+                delivered[report_bytes(s.payload)] += 1
         except ValueError:
             misrouted += 1
     valid_payloads = Counter(a.payload for a in out.sent_valid)

@@ -1,7 +1,8 @@
 """The parking service's tables (SQLAlchemy 2, typed): the one place they are defined.
 
 site -< zone -< spot -- sensor; site -< panel; spot -< occupancy_event (history); spot -- hold;
-audit (operator actions); track_point (sampled vehicle positions, kept for a retention time).
+audit (operator actions); track_point (sampled vehicle positions, kept for a retention time);
+journal_cursor (how far each gateway's occupancy journal has been applied).
 Times are UTC epoch milliseconds (``*_ms``), as on the wire. The schema is created by the
 Alembic migrations in ``services/parking/migrations``, never by ``create_all`` in production.
 """
@@ -21,6 +22,7 @@ from sqlalchemy import (
     Integer,
     String,
     UniqueConstraint,
+    false,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
@@ -28,6 +30,7 @@ __all__ = [
     "AuditRow",
     "Base",
     "HoldRow",
+    "JournalCursorRow",
     "OccupancyEventRow",
     "PanelRow",
     "SensorRow",
@@ -97,6 +100,21 @@ class SensorRow(Base):
     last_seen_ms: Mapped[int | None] = mapped_column(BigInteger, nullable=True)
     last_seq: Mapped[int | None] = mapped_column(BigInteger, nullable=True)
     battery_v: Mapped[float | None] = mapped_column(Float, nullable=True)
+    last_occupied: Mapped[bool | None] = mapped_column(Boolean, nullable=True)
+    via: Mapped[str | None] = mapped_column(ID, nullable=True)  # gateway of the last report
+    doubtful: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+
+
+class JournalCursorRow(Base):
+    """Where a gateway's occupancy journal has been applied up to."""
+
+    __tablename__ = "journal_cursor"
+    site_id: Mapped[str] = mapped_column(ID, primary_key=True)
+    gateway: Mapped[str] = mapped_column(ID, primary_key=True)
+    epoch: Mapped[int] = mapped_column(BigInteger)
+    applied: Mapped[int] = mapped_column(BigInteger)
+    head_seen: Mapped[int] = mapped_column(BigInteger)
+    updated_ms: Mapped[int] = mapped_column(BigInteger)
 
 
 class OccupancyEventRow(Base):

@@ -6,7 +6,9 @@ Each spot has one sensor (the site guarantees it). A spot is in one of four stat
   Sensor reports keep being recorded while it is closed, and on reopening the spot takes
   the state they say (or ``unknown``).
 - ``unknown``: its sensor never reported, or has been silent for at least
-  ``silence_timeout_ms`` (on the sensor's own report times).
+  ``silence_timeout_ms`` (on the sensor's own report times), or reports of it may have
+  been lost (``doubt``: a gap in the gateway's journal that could not be recovered) and
+  no newer report has come since.
 - ``occupied`` / ``free``: what the newest report of its sensor says.
 
 Ordering. A report is ordered by its key ``(ts_ms, seq, occupied, battery_v)``: the time
@@ -80,6 +82,7 @@ class ChangeCause(StrEnum):
     SILENCE = "silence"  # the sensor went silent past the timeout
     CLOSE = "close"  # an operator closed the spot
     REOPEN = "reopen"  # an operator reopened it
+    GAP = "gap"  # reports of its sensor may have been lost: unknown until the next one
 
 
 Rejection = Literal["duplicate", "stale", "unknown_sensor"]
@@ -148,6 +151,7 @@ class SpotRecord:
     last_seq: int | None
     last_ts_ms: int | None
     battery_v: float | None
+    doubtful: bool = False
 
 
 @dataclass(frozen=True)
@@ -166,6 +170,7 @@ class _Sensor:
 
     __slots__ = (
         "battery_v",
+        "doubtful",
         "duplicates",
         "key",
         "missed",
@@ -177,6 +182,7 @@ class _Sensor:
     def __init__(self) -> None:
         self.key: _ReportKey | None = None
         self.battery_v: float | None = None
+        self.doubtful = False
         self.reports = 0
         self.duplicates = 0
         self.stale = 0
@@ -295,9 +301,25 @@ class OccupancyBook:
                     last_seq=None if s.key is None else s.key[1],
                     last_ts_ms=None if s.key is None else s.key[0],
                     battery_v=s.battery_v,
+                    doubtful=s.doubtful,
                 )
             )
         return out
+
+    def record(self, sensor: str) -> SpotRecord:
+        """The persistent record of one sensor's spot."""
+        i = self._sensor_index[sensor]
+        s = self._sensors[i]
+        return SpotRecord(
+            spot=self._spot_ids[i],
+            sensor=sensor,
+            closed=self._closed[i],
+            occupied=None if s.key is None else s.key[2],
+            last_seq=None if s.key is None else s.key[1],
+            last_ts_ms=None if s.key is None else s.key[0],
+            battery_v=s.battery_v,
+            doubtful=s.doubtful,
+        )
 
     def restore(self, records: Iterable[SpotRecord], now_ms: int) -> None:
         """Load persisted records (no change events); states are derived at ``now_ms``."""
@@ -313,6 +335,7 @@ class OccupancyBook:
                     (r.last_ts_ms + self.config.silence_timeout_ms, i, r.last_ts_ms),
                 )
             s.battery_v = r.battery_v
+            s.doubtful = r.doubtful
             self._state[i] = self._derive(i, now_ms)
 
     # -- updating ------------------------------------------------------------------------
@@ -321,8 +344,9 @@ class OccupancyBook:
         """The state a spot should be in at ``now_ms``."""
         if self._closed[i]:
             return SpotState.CLOSED
-        key = self._sensors[i].key
-        if key is None or now_ms - key[0] >= self.config.silence_timeout_ms:
+        s = self._sensors[i]
+        key = s.key
+        if key is None or s.doubtful or now_ms - key[0] >= self.config.silence_timeout_ms:
             return SpotState.UNKNOWN
         return SpotState.OCCUPIED if key[2] else SpotState.FREE
 
@@ -339,7 +363,8 @@ class OccupancyBook:
         if new == old:
             return None
         self._state[i] = new
-        sensor = self._sensor_ids[i] if cause in (ChangeCause.REPORT, ChangeCause.SILENCE) else None
+        by_sensor = cause in (ChangeCause.REPORT, ChangeCause.SILENCE, ChangeCause.GAP)
+        sensor = self._sensor_ids[i] if by_sensor else None
         return SpotChange(self._spot_ids[i], self._zones[i], old, new, ts_ms, cause, sensor, seq)
 
     def apply(self, report: OccupancyReport, now_ms: int) -> ApplyResult:
@@ -367,6 +392,7 @@ class OccupancyBook:
             elif report.seq < last_seq:
                 s.restarts += 1
         s.key = key
+        s.doubtful = False
         s.reports += 1
         if report.battery_v is not None:
             s.battery_v = float(report.battery_v)
@@ -397,6 +423,20 @@ class OccupancyBook:
             if key is None or key[0] != ts:
                 continue  # superseded by a newer report
             change = self._change(i, self._derive(i, now_ms), deadline, ChangeCause.SILENCE)
+            if change is not None:
+                out.append(change)
+        return out
+
+    def doubt(self, sensors: Iterable[str], now_ms: int) -> list[SpotChange]:
+        """Reports of these sensors may have been lost: their spots are ``unknown`` (unless
+        closed) until a report newer than the last one accepted arrives."""
+        out: list[SpotChange] = []
+        for sensor in sensors:
+            i = self._sensor_index.get(sensor)
+            if i is None:
+                continue
+            self._sensors[i].doubtful = True
+            change = self._change(i, self._derive(i, now_ms), now_ms, ChangeCause.GAP)
             if change is not None:
                 out.append(change)
         return out

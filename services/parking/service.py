@@ -1,12 +1,23 @@
 """The parking service: occupancy changes in; spot, zone and panel state and guidance out.
 
-It owns the database. Every accepted occupancy report goes through the occupancy book
-(idempotent: a duplicate or stale report changes nothing); the changes it makes are
-written to the history (``store.apply_events``, idempotent too) and applied to the zone
-counts and the guidance engine, then published: ``SpotState`` on ``.../spot/<spot>``,
-``ZoneState`` on ``.../zone/<zone>``, ``PanelState`` on ``.../panel/<panel>`` for the
-panels that show a changed zone. Once a second, silent sensors turn their spots unknown
-and expired holds end.
+It owns the database. Accepted occupancy reports come from the gateways' journals
+(``OccupancyEntry``, numbered per gateway run): a ``JournalFollower`` keeps, per gateway, the
+number up to which every entry has been applied, drops what was applied already, and asks
+the gateway's journal for what a gap (a jump in the numbers, or a heartbeat head beyond
+them) shows was missed; a gap that cannot be recovered turns the spots of the sensors last
+heard through that gateway unknown until their next report. Each report then goes through
+the occupancy book (idempotent: a duplicate or stale report changes nothing); the changes
+it makes are applied to the zone counts and the guidance engine and published at once:
+``SpotState`` on ``.../spot/<spot>``, ``ZoneState`` on ``.../zone/<zone>``, ``PanelState``
+on ``.../panel/<panel>`` for the panels that show a changed zone.
+
+Writes go through a write-behind queue (``DbWriter``): the history rows, the sensors' last
+reports and the journal cursors of a batch are written in one transaction, so the database
+never holds a cursor ahead of the changes it covers; when the database is unreachable the
+writer keeps what it holds and retries with backoff until it is back. After a crash the
+service restores the book from the database and recovers from the gateways' journals what
+came after the stored cursors: every accepted change ends up in the history exactly once.
+Once a second, silent sensors turn their spots unknown and expired holds end.
 
 It keeps the latest track estimate of every vehicle and a sampled history of each (one
 point per ``history_interval_ms``, kept ``history_retention_ms``), and answers on the bus:
@@ -17,8 +28,9 @@ point per ``history_interval_ms``, kept ``history_retention_ms``), and answers o
   recorded in the audit trail whatever its outcome;
 - ``.../query/state/<topic>[/<item>]``, the current state as JSON: ``zones``, ``spots``,
   ``panels`` (lists of the state contracts), ``sensors`` (health), ``vehicles`` (latest
-  estimates), ``history?vehicle=V;since_ms=..;until_ms=..``, ``audit?since_ms=..;limit=..``
-  and ``site`` (the site-wide counts). An item narrows a list to one entry.
+  estimates), ``history?vehicle=V;since_ms=..;until_ms=..``, ``audit?since_ms=..;limit=..``,
+  ``site`` (the site-wide counts) and ``journal`` (the cursors, recovery counters and the
+  database writer's backlog). An item narrows a list to one entry.
 """
 
 from __future__ import annotations
@@ -35,26 +47,37 @@ import orjson
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session
 
-from services.bus import Bus, Query, QueryRefused, Sample
+from services.bus import Bus, BusError, Query, QueryRefused, Sample
 from services.parking.guidance import GuidanceEngine, PanelBoard
-from services.parking.occupancy import OccupancyBook, SpotChange
+from services.parking.journal import Cursor, Decision, JournalFollower
+from services.parking.occupancy import OccupancyBook, SpotChange, SpotRecord
 from services.parking.store import (
     AuditRecord,
+    CursorRecord,
+    SensorRecord,
     SpotEvent,
     TrackPoint,
     apply_events,
     audit_records,
     load_site,
     prune_track_points,
+    read_cursors,
+    read_sensors,
     record_audit,
+    spot_states,
     track_history,
+    write_cursors,
+    write_sensors,
     write_track_points,
 )
+from services.parking.writer import DbWriter
 from services.parking.zones import ZoneCounter
 from shared.contracts import (
     ContractError,
     GuidanceAnswer,
-    OccupancyReport,
+    JournalHead,
+    JournalPage,
+    OccupancyEntry,
     PanelState,
     SpotState,
     TrackEstimate,
@@ -63,20 +86,42 @@ from shared.contracts import (
     decode,
     encode,
 )
-from shared.keys import KeySpaceError, SiteKeys, check_chunk, parse_state_query
+from shared.keys import (
+    KeySpaceError,
+    SiteKeys,
+    check_chunk,
+    parse_alive,
+    parse_state_query,
+    selector,
+)
 from shared.site import Site
 
 __all__ = ["STATE_TOPICS", "ParkingService"]
 
 R = TypeVar("R")
 
-STATE_TOPICS = ("zones", "spots", "panels", "sensors", "vehicles", "history", "audit", "site")
+STATE_TOPICS = (
+    "zones",
+    "spots",
+    "panels",
+    "sensors",
+    "vehicles",
+    "history",
+    "audit",
+    "site",
+    "journal",
+)
 
 log = logging.getLogger("parkwise.parking")
 
 
 def _wall_ms() -> int:
     return time.time_ns() // 1_000_000
+
+
+def _tick_ms() -> int:
+    """Monotonic milliseconds: the journal follower's timers (never the report clock)."""
+    return time.monotonic_ns() // 1_000_000
 
 
 class ParkingService:
@@ -93,6 +138,9 @@ class ParkingService:
         history_retention_ms: int = 24 * 3_600_000,
         low_battery_v: float = 2.7,
         vehicle_max_age_ms: int = 120_000,
+        journal_grace_ms: int = 1_500,
+        journal_page: int = 5_000,
+        unreachable_after_ms: int = 5_000,
     ) -> None:
         self.site = site
         self.bus = bus
@@ -100,6 +148,18 @@ class ParkingService:
         self.keys = SiteKeys(site.id)
         self.clock_ms = clock_ms
         self.book = OccupancyBook.from_site(site)
+        self.via: dict[str, str] = {}  # sensor -> the gateway of its last accepted report
+        with Session(engine) as s, s.begin():
+            load_site(s, site, clock_ms())
+        cursors = self._restore()
+        self.follower = JournalFollower(cursors, grace_ms=journal_grace_ms)
+        self.journal_page = journal_page
+        self.unreachable_after_ms = unreachable_after_ms
+        self.live_gateways: set[str] = set()
+        self._asked_ms: dict[str, int] = {}
+        self._failing_since: dict[str, int] = {}
+        self._gap = asyncio.Event()
+        self.writer = DbWriter(engine, name="parking")
         self.zones = ZoneCounter.from_book(self.book, site_id=site.id)
         self.guidance = GuidanceEngine.from_site(site, states=self.book.states())
         self.panels = PanelBoard.from_site(site)
@@ -111,45 +171,183 @@ class ParkingService:
         self._sampled_ms: dict[str, int] = {}
         self._history: list[TrackPoint] = []
         self._pruned_ms = 0
-        self.spot_ms: dict[str, int] = {}
+        self.spot_ms: dict[str, int] = {
+            spot: ms for spot, (_, ms) in self._stored_spots.items() if ms > 0
+        }
         self.counters: Counter[str] = Counter()
-        self._db_lock = asyncio.Lock()
-        with Session(engine) as s, s.begin():
-            load_site(s, site, clock_ms())
+
+    def _restore(self) -> list[Cursor]:
+        """The book, the sensors' gateways and the journal cursors, as the database has them."""
+        with Session(self.db) as s:
+            sensors = read_sensors(s, self.site.id)
+            cursors = read_cursors(s, self.site.id)
+            self._stored_spots = spot_states(s, self.site.id)
+        known = self.site.sensor_index
+        self.book.restore(
+            (
+                SpotRecord(
+                    spot=r.spot,
+                    sensor=r.sensor,
+                    closed=r.closed,
+                    occupied=r.last_occupied,
+                    last_seq=r.last_seq,
+                    last_ts_ms=r.last_seen_ms,
+                    battery_v=r.battery_v,
+                    doubtful=r.doubtful,
+                )
+                for r in sensors
+                if r.sensor in known
+            ),
+            self.clock_ms(),
+        )
+        self.via = {r.sensor: r.via for r in sensors if r.via is not None and r.sensor in known}
+        return [Cursor(c.gateway, c.epoch, c.applied, c.head_seen) for c in cursors]
 
     # -- occupancy -------------------------------------------------------------------------
 
-    async def on_report(self, payload: bytes) -> list[SpotChange]:
-        """Apply one occupancy report; persist and publish what it changed."""
-        return await self.on_reports([payload])
-
-    async def on_reports(self, payloads: Sequence[bytes]) -> list[SpotChange]:
-        """Apply a batch of occupancy reports; persist them in one transaction, publish."""
-        now = self.clock_ms()
-        changes: list[SpotChange] = []
+    async def on_entries(self, payloads: Sequence[bytes]) -> list[SpotChange]:
+        """Apply a batch of journal entries from the bus; persist and publish the changes."""
+        now, tick = self.clock_ms(), _tick_ms()
+        decision = Decision()
         for payload in payloads:
             try:
-                report = decode(OccupancyReport, payload)
+                entry = decode(OccupancyEntry, payload)
             except ContractError as exc:
-                self.counters[f"bad_report_{exc.reason}"] += 1
+                self.counters[f"bad_entry_{exc.reason}"] += 1
                 continue
-            result = self.book.apply(report, now)
+            d = self.follower.on_entry(entry, tick)
+            decision.apply.extend(d.apply)
+            decision.doubt_gateways.extend(d.doubt_gateways)
+        if self.follower.recovery(tick):
+            self._gap.set()
+        return await self.act(decision, now)
+
+    async def on_head(self, payload: bytes) -> None:
+        """A gateway's journal heartbeat: a gap at the tail shows here."""
+        try:
+            head = decode(JournalHead, payload)
+        except ContractError as exc:
+            self.counters[f"bad_head_{exc.reason}"] += 1
+            return
+        tick = _tick_ms()
+        await self.act(self.follower.on_head(head, tick), self.clock_ms())
+        if self.follower.recovery(tick):
+            self._gap.set()
+
+    async def act(self, decision: Decision, now: int) -> list[SpotChange]:
+        """Apply a follower's decision to the book; persist and publish what it changed."""
+        changes: list[SpotChange] = []
+        touched: set[str] = set()
+        for gateway in decision.doubt_gateways:
+            sensors = [s for s, g in self.via.items() if g == gateway]
+            changes.extend(self.book.doubt(sensors, now))
+            touched.update(sensors)
+            self.counters["journal_gaps_unrecoverable"] += 1
+            log.warning(
+                "occupancy reports through a gateway may have been lost: its spots are unknown",
+                extra={"gateway": gateway, "sensors": len(sensors)},
+            )
+        for entry in decision.apply:
+            result = self.book.apply(entry.report, now)
             if not result.accepted:
                 self.counters[f"ignored_{result.reason}"] += 1
                 continue
+            self.via[entry.report.sensor] = entry.gateway
+            touched.add(entry.report.sensor)
             changes.extend(result.changes)
-        await self._commit(changes)
+        self.counters["entries_applied"] += len(decision.apply)
+        records = [self._sensor_record(s) for s in sorted(touched)]
+        cursors = [
+            CursorRecord(c.gateway, c.epoch, c.applied, c.head_seen)
+            for c in self.follower.cursors()
+        ]
+        await self._commit(changes, records, cursors)
         return changes
 
-    async def _write(self, fn: Callable[[Session], object]) -> None:
-        """Run one write transaction off the event loop (queries go on meanwhile), in order."""
+    def _sensor_record(self, sensor: str) -> SensorRecord:
+        r = self.book.record(sensor)
+        return SensorRecord(
+            sensor=sensor,
+            spot=r.spot,
+            last_seen_ms=r.last_ts_ms,
+            last_seq=r.last_seq,
+            last_occupied=r.occupied,
+            battery_v=r.battery_v,
+            via=self.via.get(sensor),
+            doubtful=r.doubtful,
+            closed=r.closed,
+        )
 
-        def work() -> None:
-            with Session(self.db) as s, s.begin():
-                fn(s)
+    def journal_stats(self) -> dict[str, object]:
+        """The journal cursors, what recovery did, and the database writer's state."""
+        f = self.follower
+        return {
+            "cursors": [c.__dict__ for c in f.cursors()],
+            "recovered": f.recovered,
+            "unrecoverable": f.unrecoverable,
+            "duplicates": f.duplicates,
+            "epoch_changes": f.epoch_changes,
+            "applied": self.counters["entries_applied"],
+            "live_gateways": sorted(self.live_gateways),
+            "writer": self.writer.stats(),
+        }
 
-        async with self._db_lock:
-            await asyncio.to_thread(work)
+    async def recover(self) -> None:
+        """Ask the gateways' journals for every gap that is due (until none is)."""
+        tick = _tick_ms()
+        for gateway, epoch, after in self.follower.recovery(tick):
+            if tick - self._asked_ms.get(gateway, -1000) < 200:
+                continue  # at most 5 questions a second per gateway
+            self._asked_ms[gateway] = tick
+            await self._recover_from(gateway, epoch, after)
+
+    async def _recover_from(self, gateway: str, epoch: int, after: int) -> None:
+        key = self.keys.journal_query(gateway)
+        while True:
+            sel = selector(key, {"after": after, "epoch": epoch, "limit": self.journal_page})
+            page: JournalPage | None = None
+            try:
+                for reply in await self.bus.query(sel):
+                    if not reply.error:
+                        page = decode(JournalPage, reply.payload)
+                        break
+            except (BusError, ContractError) as exc:
+                self.counters["journal_query_failed"] += 1
+                log.warning("journal query failed", extra={"gateway": gateway, "error": str(exc)})
+            now, tick = self.clock_ms(), _tick_ms()
+            if page is None:
+                since = self._failing_since.setdefault(gateway, tick)
+                gone = gateway not in self.live_gateways
+                if gone and tick - since >= self.unreachable_after_ms:
+                    await self.act(self.follower.unreachable(gateway), now)
+                return
+            self._failing_since.pop(gateway, None)
+            self.counters["journal_pages"] += 1
+            await self.act(self.follower.on_page(page, epoch, tick), now)
+            c = self.follower.cursor(gateway)
+            if not page.more or c is None or c.epoch != page.epoch:
+                return
+            epoch, after = c.epoch, c.applied
+
+    async def _commit(
+        self,
+        changes: Sequence[SpotChange],
+        sensors: Sequence[SensorRecord] = (),
+        cursors: Sequence[CursorRecord] = (),
+    ) -> None:
+        if not changes and not sensors and not cursors:
+            return
+        events = [SpotEvent(c.spot, str(c.new), c.ts_ms, str(c.cause), c.seq) for c in changes]
+        site_id, now = self.site.id, self.clock_ms()
+
+        def write(s: Session) -> None:
+            apply_events(s, site_id, events)
+            write_sensors(s, site_id, sensors)
+            write_cursors(s, site_id, cursors, now)
+
+        self.writer.submit(write)
+        if changes:
+            await self._publish(changes)
 
     async def _read(self, fn: Callable[[Session], R]) -> R:
         """Run a read off the event loop."""
@@ -160,11 +358,7 @@ class ParkingService:
 
         return await asyncio.to_thread(work)
 
-    async def _commit(self, changes: Sequence[SpotChange]) -> None:
-        if not changes:
-            return
-        events = [SpotEvent(c.spot, str(c.new), c.ts_ms, str(c.cause), c.seq) for c in changes]
-        await self._write(lambda s: apply_events(s, self.site.id, events))
+    async def _publish(self, changes: Sequence[SpotChange]) -> None:
         self.guidance.apply_many(changes)
         touched = self.zones.apply_many(changes)
         now = self.clock_ms()
@@ -221,17 +415,18 @@ class ParkingService:
         now = self.clock_ms()
         await self._commit(self.book.expire(now))
         self.guidance.expire(now)
-        await self.flush_history(now)
+        self.flush_history(now)
         stale = [v for v, e in self.vehicles.items() if now - e[0] > self.vehicle_max_age_ms]
         for v in stale:
             del self.vehicles[v]
 
-    async def flush_history(self, now_ms: int) -> None:
-        """Write the sampled track points; once an hour, drop those past the retention."""
+    def flush_history(self, now_ms: int) -> asyncio.Future[bool] | None:
+        """Write the sampled track points; once an hour, drop those past the retention.
+        The future is done once they are in the database."""
         points, self._history = self._history, []
         prune = now_ms - self._pruned_ms >= 3_600_000
         if not points and not prune:
-            return
+            return None
         if prune:
             self._pruned_ms = now_ms
 
@@ -242,7 +437,7 @@ class ParkingService:
                 cut = now_ms - self.history_retention_ms
                 self.counters["history_pruned"] += prune_track_points(s, self.site.id, cut)
 
-        await self._write(write)
+        return self.writer.submit(write)
 
     # -- guidance ----------------------------------------------------------------------------
 
@@ -371,7 +566,7 @@ class ParkingService:
             )
             result = "changed" if changes else "unchanged"
         record = AuditRecord(now, actor, action, spot, reason, result)
-        await self._write(lambda s: record_audit(s, self.site.id, record))
+        self.writer.submit(lambda s: record_audit(s, self.site.id, record))
         self.counters[f"operator_{action}_{result}"] += 1
         if result == "unknown_spot":
             raise QueryRefused(b'{"error": "unknown spot"}')
@@ -461,7 +656,9 @@ class ParkingService:
             until = self._int_param(query.params, "until_ms", now)
             since = self._int_param(query.params, "since_ms", until - 3_600_000)
             limit = max(1, min(self._int_param(query.params, "limit", 10_000), 100_000))
-            await self.flush_history(now)
+            if (written := self.flush_history(now)) is not None:
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(asyncio.shield(written), 2.0)
             points = await self._read(
                 lambda s: track_history(s, self.site.id, vehicle, since, until, limit)
             )
@@ -469,6 +666,8 @@ class ParkingService:
         elif topic == "audit":
             since = self._int_param(query.params, "since_ms", 0)
             limit = max(1, min(self._int_param(query.params, "limit", 500), 10_000))
+            with contextlib.suppress(TimeoutError):  # the newest actions are still queued
+                await asyncio.wait_for(self.writer.flush(), 2.0)
             records = await self._read(
                 lambda s: audit_records(s, self.site.id, since_ms=since, limit=limit)
             )
@@ -492,6 +691,8 @@ class ParkingService:
                     "holds": len(self.guidance.holds()),
                 }
             ]
+        elif topic == "journal":
+            items = [self.journal_stats()]
         else:
             raise QueryRefused(b'{"error": "unknown state topic"}')
         return orjson.dumps(items)
@@ -500,7 +701,9 @@ class ParkingService:
 
     async def run(self) -> None:
         """Serve until cancelled."""
-        changes = self.bus.subscribe(self.keys.occupancy_changes())
+        changes = self.bus.subscribe(self.keys.occupancy_changes(), queue_size=100_000)
+        heads = self.bus.subscribe(self.keys.journal_heads(), queue_size=10_000)
+        gateways = self.bus.watch_liveliness(self.keys.alive_watch("gateway"))
         tracks = self.bus.subscribe(self.keys.tracks(), queue_size=65536)
         qs = [
             self.bus.declare_queryable(self.keys.guidance(), self.on_guidance),
@@ -518,29 +721,63 @@ class ParkingService:
                 while len(batch) < 2000 and (more := changes.get_nowait()) is not None:
                     batch.append(bytes(more.payload))
                 try:
-                    await self.on_reports(batch)
+                    await self.on_entries(batch)
                 except Exception:  # one bad change must not stop the service
                     self.counters["internal_errors"] += 1
                     log.exception("parking failed on a report")
+
+        async def consume_heads() -> None:
+            async for sample in heads:
+                try:
+                    await self.on_head(bytes(sample.payload))
+                except Exception:
+                    self.counters["internal_errors"] += 1
+                    log.exception("parking failed on a journal head")
+
+        async def follow_gateways() -> None:
+            async for event in gateways:
+                try:
+                    instance = parse_alive(event.key).instance
+                except KeySpaceError:
+                    continue
+                if event.alive:
+                    self.live_gateways.add(instance)
+                else:
+                    self.live_gateways.discard(instance)
+
+        async def recover() -> None:
+            while True:
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._gap.wait(), 0.5)
+                self._gap.clear()
+                try:
+                    await self.recover()
+                except Exception:
+                    self.counters["internal_errors"] += 1
+                    log.exception("journal recovery failed")
 
         async def consume_tracks() -> None:
             sample: Sample
             async for sample in tracks:
                 self.on_track(bytes(sample.payload))
 
-        tasks = [asyncio.create_task(consume_changes()), asyncio.create_task(consume_tracks())]
+        tasks = [
+            asyncio.create_task(job())
+            for job in (consume_changes, consume_heads, follow_gateways, recover, consume_tracks)
+        ]
         try:
             while True:
                 await asyncio.sleep(1.0)
                 await self.housekeeping()
         finally:
-            log.info("final stats", extra=dict(self.counters))
+            log.info("final stats", extra={**self.counters, **self.journal_stats()})
             for t in tasks:
                 t.cancel()
                 with contextlib.suppress(asyncio.CancelledError):
                     await t
-            changes.close()
-            tracks.close()
+            for sub in (changes, heads, gateways, tracks):
+                sub.close()
             for q in qs:
                 q.close()
             token.close()
+            await self.writer.close()

@@ -16,13 +16,14 @@ from typing import Any
 
 from alembic import command
 from alembic.config import Config
-from sqlalchemy import Engine, create_engine, delete, event, select
+from sqlalchemy import Engine, create_engine, delete, event, select, update
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
 
 from services.parking.models import (
     AuditRow,
+    JournalCursorRow,
     OccupancyEventRow,
     PanelRow,
     SensorRow,
@@ -35,6 +36,8 @@ from shared.site import Site
 
 __all__ = [
     "AuditRecord",
+    "CursorRecord",
+    "SensorRecord",
     "SpotEvent",
     "TrackPoint",
     "apply_events",
@@ -43,9 +46,13 @@ __all__ = [
     "make_engine",
     "migrate",
     "prune_track_points",
+    "read_cursors",
+    "read_sensors",
     "record_audit",
     "spot_states",
     "track_history",
+    "write_cursors",
+    "write_sensors",
     "write_track_points",
 ]
 
@@ -239,6 +246,102 @@ def apply_events(session: Session, site_id: str, events: Iterable[SpotEvent]) ->
             row.status_ms = e.ts_ms
             row.closed = e.status == "closed"
     return inserted
+
+
+@dataclass(frozen=True)
+class SensorRecord:
+    """A sensor's last accepted report, as a restart needs it, and its spot's operator flag."""
+
+    sensor: str
+    spot: str
+    last_seen_ms: int | None
+    last_seq: int | None
+    last_occupied: bool | None
+    battery_v: float | None
+    via: str | None
+    doubtful: bool
+    closed: bool = False
+
+
+def write_sensors(session: Session, site_id: str, records: Sequence[SensorRecord]) -> None:
+    """Store the sensors' last reports (``closed`` lives on the spot, written by events)."""
+    if not records:
+        return
+    session.execute(
+        update(SensorRow),
+        [
+            {
+                "site_id": site_id,
+                "id": r.sensor,
+                "last_seen_ms": r.last_seen_ms,
+                "last_seq": r.last_seq,
+                "last_occupied": r.last_occupied,
+                "battery_v": r.battery_v,
+                "via": r.via,
+                "doubtful": r.doubtful,
+            }
+            for r in records
+        ],
+    )
+
+
+def read_sensors(session: Session, site_id: str) -> list[SensorRecord]:
+    """Every sensor's stored record, with its spot's operator flag."""
+    rows = session.execute(select(SpotRow.id, SpotRow.closed).where(SpotRow.site_id == site_id))
+    closed = {spot: is_closed for spot, is_closed in rows.tuples()}
+    return [
+        SensorRecord(
+            r.id,
+            r.spot_id,
+            r.last_seen_ms,
+            r.last_seq,
+            r.last_occupied,
+            r.battery_v,
+            r.via,
+            r.doubtful,
+            bool(closed.get(r.spot_id, False)),
+        )
+        for r in session.scalars(select(SensorRow).where(SensorRow.site_id == site_id))
+    ]
+
+
+@dataclass(frozen=True)
+class CursorRecord:
+    """How far one gateway's occupancy journal has been applied."""
+
+    gateway: str
+    epoch: int
+    applied: int
+    head_seen: int
+
+
+def write_cursors(
+    session: Session, site_id: str, cursors: Sequence[CursorRecord], now_ms: int
+) -> None:
+    """Store the journal cursors (upsert)."""
+    _upsert(
+        session,
+        JournalCursorRow,
+        [
+            {
+                "site_id": site_id,
+                "gateway": c.gateway,
+                "epoch": c.epoch,
+                "applied": c.applied,
+                "head_seen": c.head_seen,
+                "updated_ms": now_ms,
+            }
+            for c in cursors
+        ],
+        ["site_id", "gateway"],
+        ["epoch", "applied", "head_seen", "updated_ms"],
+    )
+
+
+def read_cursors(session: Session, site_id: str) -> list[CursorRecord]:
+    """Every stored journal cursor of the site."""
+    rows = session.scalars(select(JournalCursorRow).where(JournalCursorRow.site_id == site_id))
+    return [CursorRecord(r.gateway, r.epoch, r.applied, r.head_seen) for r in rows]
 
 
 def spot_states(session: Session, site_id: str) -> dict[str, tuple[str, int]]:

@@ -33,6 +33,9 @@ CONTRACTS = [
     contracts.ZoneState,
     contracts.PanelState,
     contracts.GuidanceAnswer,
+    contracts.OccupancyEntry,
+    contracts.JournalHead,
+    contracts.JournalPage,
 ]
 
 FIRMWARE_RSSI = (

@@ -140,6 +140,7 @@ WATCHED = [
     KEYS.sim_truths(),
     KEYS.measurements(),
     KEYS.occupancy_changes(),
+    KEYS.journal_heads(),
     KEYS.rejects(),
     KEYS.tracks(),
     KEYS.spots(),
@@ -191,6 +192,8 @@ CASES = [
     ("gateway", KEYS.measurement_in_shard(0, "car-1"), KEYS.rssi_report("obu-1")),
     ("gateway", KEYS.occupancy_change("S01"), KEYS.spot("A01")),
     ("gateway", KEYS.reject("rssi", "schema"), KEYS.track("car-1")),
+    ("gateway", KEYS.journal_head("0"), KEYS.zone("Z1")),
+    ("tracking", KEYS.track("car-1"), KEYS.journal_head("0")),
     ("tracking", KEYS.track("car-1"), KEYS.spot("A01")),
     ("parking", KEYS.spot("A01"), KEYS.occupancy_change("S01")),
     ("parking", KEYS.zone("Z1"), KEYS.track("car-1")),
@@ -251,6 +254,9 @@ def test_each_owner_answers_its_own_queries_only(sessions: dict[str, Any]) -> No
         ]
     ]
     declared.append(gateway.declare_queryable(KEYS.state_queryable("rejects"), answer("gateway")))
+    # parking tries to answer for the gateway's journal: refused too
+    spoofed_journal = parking.declare_queryable(KEYS.journal_query("0"), answer("parking"))
+    declared.append(gateway.declare_queryable(KEYS.journal_query("0"), answer("gateway")))
     declared.append(
         tracking.declare_queryable(KEYS.state("tracking", "tracking-0"), answer("tracking"))
     )
@@ -266,8 +272,16 @@ def test_each_owner_answers_its_own_queries_only(sessions: dict[str, Any]) -> No
         for key, owner in asked.items():
             _wait_queryable(api, key)
             assert _answers(api, key) == [owner], key
+        _wait_queryable(api, KEYS.journal_query("0"))
+        assert _answers(api, KEYS.journal_query("0")) == [b"gateway"]
+        # parking recovers from the gateway's journal (its own queryable, which would
+        # answer its own query locally, gone first)
+        spoofed_journal.undeclare()
+        _wait_queryable(parking, KEYS.journal_query("0"))
+        assert _answers(parking, KEYS.journal_query("0")) == [b"gateway"]
         # a field device must not read the platform's state: its query is dropped
         assert _answers(station, KEYS.state("zones"), timeout_s=1.0) == []
+        assert _answers(station, KEYS.journal_query("0"), timeout_s=1.0) == []
     finally:
         for queryable in declared:
             queryable.undeclare()

@@ -157,6 +157,26 @@ def test_records_restore_the_same_book() -> None:
     assert again.expire(1_000 + TIMEOUT)[0].spot == "P0"
 
 
+def test_a_doubted_spot_is_unknown_until_a_newer_report_even_across_a_restart() -> None:
+    b = book()
+    b.apply(rep("S0", 1, 1_000, False), 1_000)
+    b.apply(rep("S1", 1, 1_000, True), 1_000)
+    b.close("P1", 1_000)
+    changes = b.doubt(["S0", "S1", "S-unknown"], 1_500)
+    assert [(c.spot, c.new, c.cause, c.sensor) for c in changes] == [
+        ("P0", SpotState.UNKNOWN, ChangeCause.GAP, "S0")
+    ]  # a closed spot stays closed
+    again = book()
+    again.restore(b.records(), 1_600)
+    assert again.state("P0") == SpotState.UNKNOWN
+    # the same report again says nothing new; a newer one does
+    assert again.apply(rep("S0", 1, 1_000, False), 1_700).reason == "duplicate"
+    assert again.state("P0") == SpotState.UNKNOWN
+    (c,) = again.apply(rep("S0", 2, 1_800, False), 1_800).changes
+    assert (c.new, c.cause) == (SpotState.FREE, ChangeCause.REPORT)
+    assert again.reopen("P1", 1_900)[0].new == SpotState.UNKNOWN  # its reports are doubted
+
+
 def test_config_and_ids_are_checked() -> None:
     with pytest.raises(ValueError):
         OccupancyConfig(silence_timeout_ms=0)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 from pathlib import Path
 
 import orjson
@@ -10,6 +11,7 @@ import pytest
 from sqlalchemy import Engine, func, select
 from sqlalchemy.orm import Session
 
+from gateway.journal import Journal, entry_bytes
 from services.bus import MemoryBus, MemoryNetwork
 from services.parking.models import OccupancyEventRow
 from services.parking.service import ParkingService
@@ -22,10 +24,25 @@ SITE = load_site(ROOT / "deploy" / "sites" / "uab-campus.geojson")
 NOW = 1_765_533_600_000
 
 
-def _occ(sensor: str, seq: int, occupied: bool, ts: int = NOW) -> bytes:
-    return orjson.dumps(
-        {"v": 1, "sensor": sensor, "seq": seq, "ts_ms": ts, "occupied": occupied, "battery_v": 3.1}
-    )
+class _Gateway:
+    """Numbers occupancy reports the way the gateway does (its journal, one epoch)."""
+
+    def __init__(self) -> None:
+        self.journal = Journal(epoch=NOW)
+
+    def occ(self, sensor: str, seq: int, occupied: bool, ts: int = NOW) -> bytes:
+        report = orjson.dumps(
+            {
+                "v": 1,
+                "sensor": sensor,
+                "seq": seq,
+                "ts_ms": ts,
+                "occupied": occupied,
+                "battery_v": 3.1,
+            }
+        )
+        n = self.journal.append(sensor, report)
+        return entry_bytes("0", self.journal.epoch, n, report)
 
 
 def test_occupancy_in_states_out_and_guidance_with_holds(engine: Engine) -> None:
@@ -40,9 +57,13 @@ def test_occupancy_in_states_out_and_guidance_with_holds(engine: Engine) -> None
         task = asyncio.create_task(svc.run())
         await asyncio.sleep(0)
         # every spot occupied but two in zone Z1 (sensors S03, S07: spots A03, A07)
+        journal = _Gateway()
+        first_entry = b""
         for s in SITE.sensors:
-            await gw.publish(keys.occupancy_change(s.id), _occ(s.id, 1, s.id not in {"S03", "S07"}))
-        await gw.publish(keys.occupancy_change("S01"), _occ("S01", 1, True))  # duplicate
+            entry = journal.occ(s.id, 1, s.id not in {"S03", "S07"})
+            first_entry = first_entry or entry
+            await gw.publish(keys.occupancy_change(s.id), entry)
+        await gw.publish(keys.occupancy_change("S01"), first_entry)  # delivered twice
         got = [
             decode(SpotState, (await asyncio.wait_for(spots.recv(), 2)).payload)
             for _ in SITE.sensors
@@ -85,7 +106,11 @@ def test_occupancy_in_states_out_and_guidance_with_holds(engine: Engine) -> None
         assert third.spot == "A03"
         state = orjson.loads((await client.query(keys.state("zones")))[0].unwrap())
         assert {z["zone"]: z["free"] for z in state} == {"Z1": 2, "Z2": 0}
+        (journal_state,) = orjson.loads((await client.query(keys.state("journal")))[0].unwrap())
+        assert journal_state["duplicates"] == 1 and journal_state["applied"] == 20
         task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
 
     asyncio.run(scenario())
     with Session(engine) as s:
@@ -134,7 +159,7 @@ def test_operator_actions_state_topics_and_history(engine: Engine) -> None:
             replies = await client.query(selector(keys.state(topic, item), params))
             return orjson.loads(replies[0].unwrap())
 
-        await gw.publish(keys.occupancy_change("S01"), _occ("S01", 1, False))
+        await gw.publish(keys.occupancy_change("S01"), _Gateway().occ("S01", 1, False))
         await asyncio.wait_for(spots.recv(), 2)
         # an operator closes A01: the spot turns closed, is published, and the act audited
         q = selector(

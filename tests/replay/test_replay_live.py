@@ -22,7 +22,7 @@ from services.bus import BusSettings, Sample, Subscription
 from services.bus.zenoh_bus import ZenohBus
 from services.replay.demo import write_demo_trace
 from services.simulator.trace import read_trace
-from shared.contracts import OccupancyReport, Reject, RssiReport, decode
+from shared.contracts import OccupancyEntry, Reject, RssiReport, decode
 from shared.keys import SiteKeys
 from tests.replay.procs import ROOT, WAIT_S, Proc, free_port
 
@@ -101,8 +101,9 @@ def test_the_gateway_accepts_every_report_of_two_loops(
             seqs.setdefault(report.station, []).append(report.seq)
         for station, numbers in seqs.items():
             assert len(set(numbers)) == len(numbers), station  # loop 2 numbered anew
-        sensors = Counter(decode(OccupancyReport, s.payload).sensor for s in got_changes)
-        assert len(sensors) == 20
+        entries = [decode(OccupancyEntry, s.payload) for s in got_changes]
+        assert [e.n for e in entries] == list(range(1, len(entries) + 1))  # numbered, no gap
+        assert len(Counter(e.report.sensor for e in entries)) == 20
 
     try:
         asyncio.run(scenario())
