@@ -11,6 +11,12 @@ stops cleanly (the session is closed, exit status 0) on SIGINT or SIGTERM. The s
 are blocked before the session is opened, so Zenoh's threads inherit the mask, and the
 main thread takes them with ``sigwait``: no Python signal handler races the session.
 ``run_router(..., stop=event)`` runs it in-process until ``event`` is set instead.
+
+Restarted on the same port after a crash, it needs nothing from before: the clients dial
+again by themselves and re-declare their subscribers, queryables and tokens (within a
+second of it listening, ``services.bus.settings``). It announces the lease of
+``BusSettings`` (3 s), so a router that hangs without closing its connections is given
+up by its clients about 3 s later.
 """
 
 from __future__ import annotations
