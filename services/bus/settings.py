@@ -24,7 +24,7 @@ with SIGKILL and restarted on its port; ``parkwise bench faults``, ``router_rest
 - A dead router's TCP connections are closed by its kernel: every client knows at once.
   It then dials again after ``reconnect_initial_s``, doubling the wait up to
   ``reconnect_max_s`` (Zenoh's ``connect/retry``), so it is back at most about
-  ``reconnect_max_s`` after the router listens again (0.25 to 1 s: about 0.25 s measured
+  ``reconnect_max_s`` after the router listens again (0.25 to 1 s: 0.1 to 0.6 s measured
   for every service after 2.5 s down). Zenoh then re-declares by itself every
   subscriber, queryable and liveliness token of the session; what was published while
   the link was down is lost.
