@@ -162,6 +162,28 @@ def bench_gateway(
     emit_json_line(gateway.run(reports=reports, console=Console()))
 
 
+@bench_app.command("faults")
+def bench_faults(
+    only: Annotated[
+        list[str] | None, typer.Option("--only", help="Run only this scenario (repeatable)")
+    ] = None,
+    work: Annotated[
+        Path | None, typer.Option(help="Where the logs go (a temporary directory by default)")
+    ] = None,
+) -> None:
+    """Fault injection: kill -9 of parking and tracking, PostgreSQL and router restarts."""
+    import tempfile
+
+    from services.bench import faults
+
+    console = Console()
+    with tempfile.TemporaryDirectory(prefix="parkwise-faults-") as tmp:
+        figures = faults.run(work or Path(tmp), console, only)
+    emit_json_line(figures)
+    ok = figures["occupancy_lost"] == 0 and figures["max_recovery_s"] is not None
+    raise typer.Exit(0 if ok else 1)
+
+
 @bench_app.command("api")
 def bench_api(
     duration: Annotated[float, typer.Option(min=1.0, help="Seconds of each load phase")] = 10.0,

@@ -15,7 +15,7 @@ from typing import Any
 
 from rich.console import Console
 
-__all__ = ["Scenario", "ScenarioResult"]
+__all__ = ["Scenario", "ScenarioResult", "run", "scenarios", "summary"]
 
 
 @dataclass
@@ -50,3 +50,74 @@ class ScenarioResult:
 
 # a scenario: (working directory for its logs and files, console for progress) -> result
 Scenario = Callable[[Path, Console], ScenarioResult]
+
+
+def _tracking_restart(work: Path, console: Console) -> ScenarioResult:
+    from services.bench.faults_tracking import tracking_kill
+
+    return tracking_kill(work, console, restart=True)
+
+
+def scenarios() -> dict[str, Scenario]:
+    """Every scenario of the suite, by name, in the order it runs."""
+    from services.bench.faults_occupancy import (
+        parking_kill,
+        postgres_restart,
+        router_restart_occupancy,
+    )
+    from services.bench.faults_router import router_restart
+
+    return {
+        "parking-kill": parking_kill,
+        "postgres-restart": postgres_restart,
+        "router-restart-occupancy": router_restart_occupancy,
+        "router-restart-api": router_restart,
+        "tracking-kill": _tracking_restart,
+    }
+
+
+def summary(results: list[ScenarioResult]) -> dict[str, Any]:
+    """The suite's last JSON line."""
+    recoveries = [r.recovery_s for r in results]
+    return {
+        "bench": "faults",
+        "occupancy_lost": sum(r.lost for r in results if r.kind == "occupancy"),
+        "lost": sum(r.lost for r in results),
+        "max_recovery_s": None
+        if any(x is None for x in recoveries)
+        else round(max((x for x in recoveries if x is not None), default=0.0), 3),
+        "scenarios": {r.name: r.to_json() for r in results},
+    }
+
+
+def run(work: Path, console: Console, only: list[str] | None = None) -> dict[str, Any]:
+    """Run the scenarios (``only`` these, by name), print their table; the summary."""
+    from rich.table import Table
+
+    chosen = scenarios()
+    unknown = sorted(set(only or ()) - set(chosen))
+    if unknown:
+        raise ValueError(f"unknown scenarios {unknown}: choose from {sorted(chosen)}")
+    results: list[ScenarioResult] = []
+    for name, scenario in chosen.items():
+        if only and name not in only:
+            continue
+        console.rule(name)
+        result = scenario(work / name, console)
+        result.name = name
+        results.append(result)
+    table = Table(title="fault scenarios")
+    for col in ("scenario", "kind", "recovery s", "sent", "accepted", "applied", "lost"):
+        table.add_column(col, justify="left" if col in ("scenario", "kind") else "right")
+    for r in results:
+        table.add_row(
+            r.name,
+            r.kind,
+            "never" if r.recovery_s is None else f"{r.recovery_s:.3f}",
+            str(r.sent),
+            str(r.accepted),
+            str(r.applied),
+            str(r.lost),
+        )
+    console.print(table)
+    return summary(results)

@@ -41,6 +41,7 @@ import logging
 import time
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from typing import TypeVar
 
 import orjson
@@ -96,7 +97,7 @@ from shared.keys import (
 )
 from shared.site import Site
 
-__all__ = ["STATE_TOPICS", "ParkingService"]
+__all__ = ["STATE_TOPICS", "OccupancyWrite", "ParkingService"]
 
 R = TypeVar("R")
 
@@ -122,6 +123,33 @@ def _wall_ms() -> int:
 def _tick_ms() -> int:
     """Monotonic milliseconds: the journal follower's timers (never the report clock)."""
     return time.monotonic_ns() // 1_000_000
+
+
+@dataclass
+class OccupancyWrite:
+    """What a batch of journal entries leaves to write: the history rows, the sensors' last
+    reports and the cursors, in one transaction; later batches merge into it while it waits
+    (events appended, the newest record of each sensor and cursor kept)."""
+
+    site_id: str
+    events: list[SpotEvent]
+    sensors: dict[str, SensorRecord]
+    cursors: dict[str, CursorRecord]
+    now_ms: int
+
+    def merge(self, later: object) -> bool:
+        if not isinstance(later, OccupancyWrite) or later.site_id != self.site_id:
+            return False
+        self.events.extend(later.events)
+        self.sensors.update(later.sensors)
+        self.cursors.update(later.cursors)
+        self.now_ms = later.now_ms
+        return True
+
+    def __call__(self, session: Session) -> None:
+        apply_events(session, self.site_id, self.events)
+        write_sensors(session, self.site_id, list(self.sensors.values()))
+        write_cursors(session, self.site_id, list(self.cursors.values()), self.now_ms)
 
 
 class ParkingService:
@@ -338,14 +366,15 @@ class ParkingService:
         if not changes and not sensors and not cursors:
             return
         events = [SpotEvent(c.spot, str(c.new), c.ts_ms, str(c.cause), c.seq) for c in changes]
-        site_id, now = self.site.id, self.clock_ms()
-
-        def write(s: Session) -> None:
-            apply_events(s, site_id, events)
-            write_sensors(s, site_id, sensors)
-            write_cursors(s, site_id, cursors, now)
-
-        self.writer.submit(write)
+        self.writer.submit(
+            OccupancyWrite(
+                self.site.id,
+                events,
+                {r.sensor: r for r in sensors},
+                {c.gateway: c for c in cursors},
+                self.clock_ms(),
+            )
+        )
         if changes:
             await self._publish(changes)
 

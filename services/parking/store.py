@@ -16,7 +16,7 @@ from typing import Any
 
 from alembic import command
 from alembic.config import Config
-from sqlalchemy import Engine, create_engine, delete, event, select, update
+from sqlalchemy import Engine, create_engine, delete, event, select
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
@@ -265,14 +265,15 @@ class SensorRecord:
 
 def write_sensors(session: Session, site_id: str, records: Sequence[SensorRecord]) -> None:
     """Store the sensors' last reports (``closed`` lives on the spot, written by events)."""
-    if not records:
-        return
-    session.execute(
-        update(SensorRow),
+    columns = ["last_seen_ms", "last_seq", "last_occupied", "battery_v", "via", "doubtful"]
+    _upsert(
+        session,
+        SensorRow,
         [
             {
                 "site_id": site_id,
                 "id": r.sensor,
+                "spot_id": r.spot,
                 "last_seen_ms": r.last_seen_ms,
                 "last_seq": r.last_seq,
                 "last_occupied": r.last_occupied,
@@ -282,6 +283,8 @@ def write_sensors(session: Session, site_id: str, records: Sequence[SensorRecord
             }
             for r in records
         ],
+        ["site_id", "id"],
+        columns,
     )
 
 

@@ -12,6 +12,10 @@ so the first write after a restart reconnects.
 
 A write that fails for another reason (a constraint, a bug) is retried alone; if it fails
 alone it is dropped with its error logged, and the others of its batch still go in.
+
+A write that is a ``Mergeable`` (it has ``merge(later)``) absorbs the next writes of its
+own type while it waits in the queue, so a burst, or everything held through an outage,
+goes in as a few large statements rather than thousands of small ones.
 """
 
 from __future__ import annotations
@@ -22,16 +26,28 @@ import logging
 import time
 from collections import deque
 from collections.abc import Callable
+from typing import Protocol, runtime_checkable
 
 from sqlalchemy import Engine
 from sqlalchemy import exc as sa_exc
 from sqlalchemy.orm import Session
 
-__all__ = ["DbWriter", "is_transient"]
+__all__ = ["DbWriter", "Mergeable", "is_transient"]
 
 log = logging.getLogger("parkwise.db")
 
 Write = Callable[[Session], object]
+
+
+@runtime_checkable
+class Mergeable(Protocol):
+    """A write that can take a later write of its type into itself (order kept)."""
+
+    def __call__(self, session: Session) -> object: ...
+
+    def merge(self, later: Mergeable) -> bool:
+        """Absorb ``later`` (written as if both ran in order); False if it cannot."""
+        ...
 
 
 def is_transient(error: BaseException) -> bool:
@@ -52,7 +68,7 @@ class DbWriter:
         name: str = "db",
         batch: int = 500,
         initial_backoff_s: float = 0.1,
-        max_backoff_s: float = 2.0,
+        max_backoff_s: float = 1.0,
     ) -> None:
         self.engine = engine
         self.name = name
@@ -62,6 +78,8 @@ class DbWriter:
         self._queue: deque[tuple[Write, asyncio.Future[bool]]] = deque()
         self._wake: asyncio.Event | None = None
         self._task: asyncio.Task[None] | None = None
+        self._inflight = 0  # writes at the front of the queue being written now
+        self.merged = 0
         self.written = 0
         self.dropped = 0
         self.retries = 0
@@ -77,6 +95,11 @@ class DbWriter:
     def submit(self, fn: Write) -> asyncio.Future[bool]:
         """Queue a write; the future says whether it was committed."""
         loop = asyncio.get_running_loop()
+        if len(self._queue) > self._inflight and isinstance(fn, Mergeable):
+            last, last_future = self._queue[-1]
+            if type(last) is type(fn) and isinstance(last, Mergeable) and last.merge(fn):
+                self.merged += 1
+                return last_future
         future: asyncio.Future[bool] = loop.create_future()
         self._queue.append((fn, future))
         if self._wake is None:
@@ -106,6 +129,7 @@ class DbWriter:
         return {
             "backlog": self.backlog,
             "written": self.written,
+            "merged": self.merged,
             "dropped": self.dropped,
             "retries": self.retries,
             "outages": self.outages,
@@ -122,17 +146,20 @@ class DbWriter:
                 await self._wake.wait()
                 continue
             group = [self._queue[i] for i in range(min(self.batch, len(self._queue)))]
+            self._inflight = len(group)
             try:
                 await asyncio.to_thread(self._transaction, [fn for fn, _ in group])
             except Exception as error:
-                if is_transient(error):
-                    self._unreachable(error)
+                failure = error if is_transient(error) else await self._one_by_one(group)
+                if failure is not None:  # unreachable: everything is retried
+                    self._inflight = 0  # merged into while it waits
+                    self._unreachable(failure)
                     await asyncio.sleep(backoff)
                     backoff = min(backoff * 2, self.max_backoff_s)
                     continue
-                await self._one_by_one(group)
             else:
                 self._done(group, True)
+            self._inflight = 0
             backoff = self.initial_backoff_s
             if self.down_since is not None:
                 log.info(
@@ -157,19 +184,23 @@ class DbWriter:
                 extra={"error": self.last_error, "backlog": len(self._queue)},
             )
 
-    async def _one_by_one(self, group: list[tuple[Write, asyncio.Future[bool]]]) -> None:
+    async def _one_by_one(
+        self, group: list[tuple[Write, asyncio.Future[bool]]]
+    ) -> BaseException | None:
+        """Each write of a failed group alone; the error if the database went away."""
         for item in group:
             fn, _ = item
             try:
                 await asyncio.to_thread(self._transaction, [fn])
             except Exception as error:
                 if is_transient(error):
-                    return  # the database went away meanwhile: the main loop retries
+                    return error
                 self.dropped += 1
                 log.exception("a database write failed and was dropped")
                 self._done([item], False)
             else:
                 self._done([item], True)
+        return None
 
     def _done(self, group: list[tuple[Write, asyncio.Future[bool]]], ok: bool) -> None:
         for item in group:

@@ -141,6 +141,7 @@ WATCHED = [
     KEYS.measurements(),
     KEYS.occupancy_changes(),
     KEYS.journal_heads(),
+    KEYS.snapshot("tracking", "shard-0"),
     KEYS.rejects(),
     KEYS.tracks(),
     KEYS.spots(),
@@ -194,6 +195,8 @@ CASES = [
     ("gateway", KEYS.reject("rssi", "schema"), KEYS.track("car-1")),
     ("gateway", KEYS.journal_head("0"), KEYS.zone("Z1")),
     ("tracking", KEYS.track("car-1"), KEYS.journal_head("0")),
+    ("tracking", KEYS.snapshot("tracking", "shard-0"), KEYS.zone("Z1")),
+    ("parking", KEYS.zone("Z1"), KEYS.snapshot("tracking", "shard-0")),
     ("tracking", KEYS.track("car-1"), KEYS.spot("A01")),
     ("parking", KEYS.spot("A01"), KEYS.occupancy_change("S01")),
     ("parking", KEYS.zone("Z1"), KEYS.track("car-1")),
@@ -540,3 +543,27 @@ def test_the_platform_runs_under_the_acl(router: str, tmp_path: Path) -> None:
     finally:
         for proc in services:
             proc.kill()
+
+
+def test_only_tracking_declares_candidate_tokens(sessions: dict[str, Any]) -> None:
+    """A standby's candidate token (tracking shard ownership) is tracking's alone."""
+    inbox = Inbox()
+    group = KEYS.candidates("tracking", "shard-5")
+    watch = (
+        sessions["operator"]
+        .liveliness()
+        .declare_subscriber(group, lambda s: inbox.add(str(s.key_expr), str(s.kind)), history=True)
+    )
+    spoof = KEYS.candidate("tracking", "shard-5", "from-parking")
+    own = KEYS.candidate("tracking", "shard-5", "standby-1")
+    tokens = [
+        sessions["parking"].liveliness().declare_token(spoof),
+        sessions["tracking"].liveliness().declare_token(own),
+    ]
+    try:
+        got = inbox.wait_for(own, "SampleKind.PUT")
+        assert (spoof, "SampleKind.PUT") not in got
+    finally:
+        for token in tokens:
+            token.undeclare()
+        watch.undeclare()
