@@ -42,12 +42,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
-import signal
-import socket
-import subprocess
-import sys
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
@@ -60,6 +55,7 @@ from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed
 
 from services.bench.faults import ScenarioResult
+from services.bench.procs import ServiceProcess, free_port, wait_port
 from services.bus import BusError, BusSettings, LivelinessEvent, Subscription
 from services.bus.zenoh_bus import ZenohBus
 from services.sites import resolve_site_path
@@ -72,73 +68,14 @@ __all__ = [
     "SERVICES",
     "RouterRestartPlatform",
     "RouterRestartRun",
-    "ServiceProcess",
-    "free_port",
     "router_restart",
     "run_router_restart",
 ]
 
-ROOT = Path(__file__).resolve().parents[2]
 RECONNECT_TARGET_S = 5.0
 SERVICES = ("gateway", "tracking", "parking", "api")
 VEHICLE = "run-0"
 SENSOR_INDEX = 0  # the spot sensor the field toggles
-
-
-def free_port() -> int:
-    """A TCP port free on loopback right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def port_open(port: int) -> bool:
-    """Whether something accepts TCP connections on ``127.0.0.1:port``."""
-    with socket.socket() as s:
-        s.settimeout(0.2)
-        return s.connect_ex(("127.0.0.1", port)) == 0
-
-
-class ServiceProcess:
-    """One ``python -m services.cli <args>`` child, its output in ``<logs>/<name>.log``."""
-
-    def __init__(self, name: str, args: Sequence[str], logs: Path, env: dict[str, str]) -> None:
-        self.name = name
-        self.log_path = logs / f"{name}.log"
-        with self.log_path.open("ab") as log:
-            self.popen = subprocess.Popen(
-                [sys.executable, "-m", "services.cli", *args],
-                cwd=ROOT,
-                env=env,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                start_new_session=True,
-            )
-
-    @property
-    def running(self) -> bool:
-        """Whether it has not exited."""
-        return self.popen.poll() is None
-
-    def tail(self, chars: int = 3000) -> str:
-        """The end of its log, for failure messages."""
-        return self.log_path.read_text(errors="replace")[-chars:]
-
-    def kill(self) -> None:
-        """SIGKILL, and reap it."""
-        if self.popen.poll() is None:
-            self.popen.send_signal(signal.SIGKILL)
-        self.popen.wait()
-
-    def stop(self, timeout_s: float = 10.0) -> int:
-        """SIGTERM, then SIGKILL if it is still up after ``timeout_s``; its exit status."""
-        if self.popen.poll() is None:
-            self.popen.send_signal(signal.SIGTERM)
-            try:
-                return self.popen.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                self.kill()
-        return self.popen.wait()
 
 
 class RouterRestartPlatform:
@@ -174,14 +111,7 @@ class RouterRestartPlatform:
             self.work,
             self.env,
         )
-        deadline = time.monotonic() + timeout_s
-        while not port_open(self.port):
-            if not self.router.running:
-                raise RuntimeError(f"the router exited: {self.router.tail()}")
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"the router did not listen on {self.endpoint}")
-            time.sleep(0.01)
-        return time.monotonic()
+        return wait_port(self.port, self.router, timeout_s)
 
     def kill_router(self) -> float:
         """SIGKILL the router; the ``time.monotonic()`` of the kill."""

@@ -34,10 +34,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import signal
-import socket
-import subprocess
-import sys
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -49,6 +45,7 @@ import orjson
 from rich.console import Console
 
 from services.bench.faults import ScenarioResult
+from services.bench.procs import ROOT, ServiceProcess, start_router
 from services.bus import BusSettings
 from services.bus.zenoh_bus import ZenohBus
 from services.simulator.channel import RadioChannel
@@ -58,9 +55,9 @@ from shared.contracts import RssiReading, RssiReport, TrackEstimate, decode, enc
 from shared.keys import SiteKeys
 from shared.site import Site, load_site
 
-__all__ = ["Child", "Field", "free_port", "start_router", "start_tracking", "tracking_kill"]
+__all__ = ["Field", "start_tracking", "tracking_kill"]
 
-ROOT = Path(__file__).resolve().parents[2]
+
 SITE_PATH = ROOT / "deploy" / "sites" / "uab-campus.geojson"
 VEHICLES = 4
 PERIOD_S = 0.2
@@ -69,68 +66,10 @@ AFTER_S = 4.0
 START_S = 30.0  # a child's start (imports, Zenoh) on a loaded machine
 
 
-def free_port() -> int:
-    """A TCP port free on loopback right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-class Child:
-    """``python -m services.cli ...`` with its output in ``<work>/<name>.log``."""
-
-    def __init__(self, name: str, args: list[str], work: Path) -> None:
-        self.name = name
-        self.log = work / f"{name}.log"
-        with self.log.open("wb") as out:
-            self.popen = subprocess.Popen(
-                [sys.executable, "-m", "services.cli", *args],
-                cwd=ROOT,
-                stdout=out,
-                stderr=subprocess.STDOUT,
-            )
-
-    def tail(self) -> str:
-        """The end of its log, for failure messages."""
-        return self.log.read_text(errors="replace")[-3000:]
-
-    def kill9(self) -> None:
-        """SIGKILL: no handler runs, no token is withdrawn by the process itself."""
-        self.popen.send_signal(signal.SIGKILL)
-        self.popen.wait()
-
-    def stop(self, timeout_s: float = 10.0) -> int | None:
-        """SIGTERM, then SIGKILL if it does not exit in time; its exit status."""
-        if self.popen.poll() is None:
-            self.popen.send_signal(signal.SIGTERM)
-            try:
-                self.popen.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.popen.kill()
-                self.popen.wait()
-        return self.popen.returncode
-
-
-def start_router(work: Path) -> tuple[Child, str]:
-    """A router on a free loopback port, once it accepts connections; and its endpoint."""
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    router = Child("router", ["router", "--listen", endpoint], work)
-    deadline = time.monotonic() + START_S
-    while True:
-        with socket.socket() as s:
-            s.settimeout(0.2)
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return router, endpoint
-        if router.popen.poll() is not None or time.monotonic() > deadline:
-            raise RuntimeError(f"router did not start: {router.tail()}")
-        time.sleep(0.02)
-
-
-def start_tracking(work: Path, endpoint: str, name: str, *extra: str) -> Child:
+def start_tracking(work: Path, endpoint: str, name: str, *extra: str) -> ServiceProcess:
     """A tracking instance of shard 0 of 1 named ``name``, without self-calibration."""
     args = ["tracking", "uab-campus", "--instance", name, "--no-self-calibrate"]
-    return Child(name, [*args, "--connect", endpoint, *extra], work)
+    return ServiceProcess(name, [*args, "--connect", endpoint, *extra], work)
 
 
 @dataclass
@@ -237,7 +176,7 @@ def _estimated(fld: Field) -> set[tuple[str, int]]:
 async def _run(work: Path, console: Console, restart: bool) -> ScenarioResult:
     site = load_site(SITE_PATH)
     state = work / "state"
-    router, endpoint = start_router(work)
+    router, endpoint = start_router(work, timeout_s=START_S)
     children = [router]
     try:
         async with await ZenohBus.open(BusSettings(connect=[endpoint])) as bus:
@@ -260,7 +199,7 @@ async def _run(work: Path, console: Console, restart: bool) -> ScenarioResult:
             last_before = {e.vehicle: e for _, e in fld.got}
             kill_wall_ms = time.time_ns() // 1_000_000
             t_kill = time.monotonic()
-            a.kill9()
+            a.kill()
             await fld.feed(AFTER_S)
             await fld.drain()
             watcher.cancel()
@@ -327,11 +266,16 @@ async def _run(work: Path, console: Console, restart: bool) -> ScenarioResult:
 
 
 async def _restart(
-    work: Path, endpoint: str, fld: Field, b: Child, common: tuple[str, ...], children: list[Child]
+    work: Path,
+    endpoint: str,
+    fld: Field,
+    b: ServiceProcess,
+    common: tuple[str, ...],
+    children: list[ServiceProcess],
 ) -> dict[str, Any]:
     """Kill the remaining owner and start one instance alone on the state directory."""
     last = {e.vehicle: e for _, e in fld.got}
-    b.kill9()
+    b.kill()
     c = start_tracking(work, endpoint, "tracking-c", *common)
     children.append(c)
     t_start = time.monotonic()

@@ -102,11 +102,12 @@ def start_router(
     *,
     name: str = "router",
     env: Mapping[str, str] | None = None,
+    timeout_s: float = 20.0,
 ) -> tuple[ServiceProcess, str]:
     """``parkwise router`` on ``port`` (a free one by default), once it accepts
     connections; the process and its endpoint."""
     port = free_port() if port is None else port
     endpoint = f"tcp/127.0.0.1:{port}"
     router = ServiceProcess(name, ["router", "--listen", endpoint], logs, env)
-    wait_port(port, router)
+    wait_port(port, router, timeout_s)
     return router, endpoint
