@@ -92,6 +92,28 @@ services:
       PARKWISE_BUS_PASSWORD: ${TRACKING_BUS_PASSWORD:?set TRACKING_BUS_PASSWORD in .env}
     healthcheck: *tracking-health
 
+  # a hot standby per shard: it keeps the owner's snapshots and recent reports and takes
+  # the shard over within tens of milliseconds if the owner dies (docs/recovery.md)
+  tracking-0-standby:
+    <<: *service
+    command:
+      ["tracking", "uab-campus", "--shard", "0", "--shards", "2", "--instance", "tracking-0-standby"]
+    environment:
+      <<: *bus
+      PARKWISE_BUS_USER: tracking
+      PARKWISE_BUS_PASSWORD: ${TRACKING_BUS_PASSWORD:?set TRACKING_BUS_PASSWORD in .env}
+    healthcheck: *tracking-health
+
+  tracking-1-standby:
+    <<: *service
+    command:
+      ["tracking", "uab-campus", "--shard", "1", "--shards", "2", "--instance", "tracking-1-standby"]
+    environment:
+      <<: *bus
+      PARKWISE_BUS_USER: tracking
+      PARKWISE_BUS_PASSWORD: ${TRACKING_BUS_PASSWORD:?set TRACKING_BUS_PASSWORD in .env}
+    healthcheck: *tracking-health
+
   parking:
     <<: *service
     command: ["parking", "uab-campus"]

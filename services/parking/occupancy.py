@@ -290,29 +290,17 @@ class OccupancyBook:
 
     def records(self) -> list[SpotRecord]:
         """Every spot's persistent record (operator flag and last accepted report)."""
-        out = []
-        for i, s in enumerate(self._sensors):
-            out.append(
-                SpotRecord(
-                    spot=self._spot_ids[i],
-                    sensor=self._sensor_ids[i],
-                    closed=self._closed[i],
-                    occupied=None if s.key is None else s.key[2],
-                    last_seq=None if s.key is None else s.key[1],
-                    last_ts_ms=None if s.key is None else s.key[0],
-                    battery_v=s.battery_v,
-                    doubtful=s.doubtful,
-                )
-            )
-        return out
+        return [self._record(i) for i in range(len(self._sensors))]
 
     def record(self, sensor: str) -> SpotRecord:
         """The persistent record of one sensor's spot."""
-        i = self._sensor_index[sensor]
+        return self._record(self._sensor_index[sensor])
+
+    def _record(self, i: int) -> SpotRecord:
         s = self._sensors[i]
         return SpotRecord(
             spot=self._spot_ids[i],
-            sensor=sensor,
+            sensor=self._sensor_ids[i],
             closed=self._closed[i],
             occupied=None if s.key is None else s.key[2],
             last_seq=None if s.key is None else s.key[1],

@@ -14,7 +14,6 @@ import asyncio
 import os
 import queue
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -28,6 +27,7 @@ import pytest
 import zenoh
 from pydantic import SecretStr, ValidationError
 
+from services.bench.procs import free_port, port_open
 from services.bus.base import BusConfigError, BusConnectError, BusError, Sample
 from services.bus.router import run_router
 from services.bus.settings import BusSettings
@@ -51,20 +51,6 @@ def _hermetic_bus_env(monkeypatch: pytest.MonkeyPatch) -> None:
 def run(coro: Coroutine[Any, Any, None], timeout_s: float = 45.0) -> None:
     """Run an async test body with an overall deadline."""
     asyncio.run(asyncio.wait_for(coro, timeout_s))
-
-
-def free_port() -> int:
-    """A TCP port free on loopback right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def port_open(port: int) -> bool:
-    """Whether something accepts TCP connections on ``127.0.0.1:port``."""
-    with socket.socket() as s:
-        s.settimeout(0.2)
-        return s.connect_ex(("127.0.0.1", port)) == 0
 
 
 def wait_for(predicate: Callable[[], bool], timeout_s: float, what: str) -> None:

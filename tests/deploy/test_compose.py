@@ -159,6 +159,11 @@ def test_make_run_and_compose_start_the_same_entry_points_with_the_same_options(
     compose = {name: [str(a) for a in svc["command"]] for name, svc in OURS.items()}
     for name in ("gateway", "tracking-0", "tracking-1", "parking", "api"):
         assert compose[name] == local[name], name
+    # each shard's standby: the owner's command under an instance name of its own
+    for shard in ("0", "1"):
+        standby = compose[f"tracking-{shard}-standby"]
+        assert standby == [*local[f"tracking-{shard}"], "--instance", f"tracking-{shard}-standby"]
+        _parse(standby)
     # the field traffic: simulated live by make run, the looping demo trace in compose;
     # the router: the Python router locally, zenohd with the ACL config in compose
     assert local["feed"][0] == "feed" and compose["replayer"][0] == "replay"
