@@ -32,6 +32,7 @@ import orjson
 from rich.console import Console
 from rich.table import Table
 
+from services.bench import cpu
 from services.bench.api import _pct, bench_platform
 from services.bus import BusError, BusSettings
 from services.bus.zenoh_bus import ZenohBus
@@ -175,6 +176,7 @@ async def _bench(
             await spot(s)
         await asyncio.sleep(2.0)
         console.print(f"feeding {len(schedule[0])} reports a second for {duration} s ...")
+        cpu_before = cpu.snapshot()
         start = time.monotonic()
         changes_per_s = len(sensors) / 300.0
         for k, second in enumerate(schedule):
@@ -194,6 +196,7 @@ async def _bench(
                 occupied[sensor] = not occupied[sensor]
                 await spot(sensor)
         feed_s = time.monotonic() - start
+        cpu_feed = cpu.diff(cpu_before, cpu.snapshot())
         # the tail: until every stage has caught up (or two minutes); a saturated platform
         # drains its queues late, and that lateness is in the latencies
         drained_at = time.monotonic() + 120.0
@@ -272,4 +275,42 @@ async def _bench(
         f"report -> WebSocket latency: p50 {result['p50_ms']} ms, p99 {result['p99_ms']} ms, "
         f"max {result['max_ms']} ms; feeder at most {result['feeder_max_late_ms']} ms late"
     )
+    result.update(_cpu_table(cpu_feed, sent_rssi, feed_s, console))
     return result
+
+
+def _cpu_table(
+    spent: dict[str, float], reports: int, feed_s: float, console: Console
+) -> dict[str, Any]:
+    """CPU per report of each process while the field was sending, and what it adds up to:
+    the cores the whole path takes at this rate, and would take at one report per vehicle
+    per second for 5,000 vehicles."""
+    table = Table(title="CPU while feeding (this process is the field and the watcher)")
+    table.add_column("process")
+    table.add_column("CPU s", justify="right")
+    table.add_column("us per report", justify="right")
+    table.add_column("cores", justify="right")
+    per_report = {k: 1e6 * v / max(reports, 1) for k, v in spent.items()}
+    for name in sorted(spent, key=lambda k: -spent[k]):
+        table.add_row(
+            name, f"{spent[name]:.2f}", f"{per_report[name]:.0f}", f"{spent[name] / feed_s:.2f}"
+        )
+    total = sum(spent.values())
+    platform = sum(v for k, v in spent.items() if k not in ("bench", "api_load sink"))
+    table.add_row(
+        "all", f"{total:.2f}", f"{1e6 * total / max(reports, 1):.0f}", f"{total / feed_s:.2f}"
+    )
+    console.print(table)
+    platform_us = 1e6 * platform / max(reports, 1)
+    console.print(
+        f"the platform's processes: {platform_us:.0f} us of CPU per report, so "
+        f"{platform_us * 5000 / 1e6:.1f} cores for 5,000 reports a second "
+        f"({os.cpu_count()} on this machine)"
+    )
+    return {
+        "cpu_us_per_report": {k: round(v) for k, v in per_report.items()},
+        "cores_used": round(total / feed_s, 2),
+        "platform_cpu_us_per_report": round(platform_us),
+        "platform_cores_at_5000_per_s": round(platform_us * 5000 / 1e6, 2),
+        "cores_here": os.cpu_count(),
+    }
