@@ -91,25 +91,26 @@ def _upsert(
     keys: Sequence[str],
     update: Sequence[str],
 ) -> int:
-    """Insert rows, updating ``update`` columns (or ignoring) on a key conflict; rows written."""
+    """Insert rows, updating ``update`` columns (or ignoring) on a key conflict; rows written.
+
+    One statement, compiled once (and cached), executed over all the rows: SQLAlchemy
+    sends them in multi-row batches ("insertmanyvalues"), with RETURNING to count the rows
+    written (a row skipped on conflict returns nothing; rowcount is not reliable for
+    multi-row statements across drivers).
+    """
     if not rows:
         return 0
-    written = 0
     dialect = session.get_bind().dialect.name
     insert = pg_insert if dialect == "postgresql" else sqlite_insert
-    for chunk in range(0, len(rows), 2000):
-        stmt = insert(row_type).values(rows[chunk : chunk + 2000])
-        if update:
-            stmt = stmt.on_conflict_do_update(
-                index_elements=list(keys), set_={c: stmt.excluded[c] for c in update}
-            )
-        else:
-            stmt = stmt.on_conflict_do_nothing(index_elements=list(keys))
-        # rows that RETURNING reports: a row skipped on conflict returns nothing (rowcount is
-        # not reliable for multi-row statements across drivers)
-        key_col = getattr(row_type, keys[0])
-        written += len(session.execute(stmt.returning(key_col)).all())
-    return written
+    stmt = insert(row_type)
+    if update:
+        stmt = stmt.on_conflict_do_update(
+            index_elements=list(keys), set_={c: stmt.excluded[c] for c in update}
+        )
+    else:
+        stmt = stmt.on_conflict_do_nothing(index_elements=list(keys))
+    key_col = getattr(row_type, keys[0])
+    return len(session.execute(stmt.returning(key_col), rows).all())
 
 
 def load_site(session: Session, site: Site, now_ms: int | None = None) -> None:
