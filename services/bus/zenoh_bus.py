@@ -5,7 +5,9 @@ is done here once:
 
 - Every Zenoh callback (subscriber, liveliness subscriber, queryable) only reads the
   sample it was given (key, kind, payload bytes) and hands it to the event loop with
-  ``loop.call_soon_threadsafe(...)``. It never calls the session, never blocks, never
+  ``loop.call_soon_threadsafe(...)``; a subscriber's samples go through an inbox, with one
+  hand-off per burst (a sample that finds a hand-off pending only joins the inbox), so a
+  burst wakes the loop once. It never calls the session, never blocks, never
   touches a queue from the wrong thread. If the loop is already closed the item is
   dropped.
 - Samples land in a ``Subscription`` (bounded, drops the oldest and counts it), so a slow
@@ -273,10 +275,21 @@ class ZenohBus:
         subscription: Subscription[Sample] = Subscription(key_expr, size, on_close)
         deliver = subscription.deliver
         put_kind = zenoh.SampleKind.PUT
+        # samples wait here for the loop; one hand-off per burst, not one per sample
+        inbox: collections.deque[Sample] = collections.deque()
+        scheduled = [False]
+
+        def drain() -> None:  # the loop's thread
+            scheduled[0] = False  # before emptying: a sample added meanwhile is taken or
+            while inbox:  # schedules a drain of its own
+                deliver(inbox.popleft())
 
         def on_sample(sample: Any) -> None:  # Zenoh thread
             if sample.kind == put_kind:
-                self._handoff(deliver, Sample(str(sample.key_expr), sample.payload.to_bytes()))
+                inbox.append(Sample(str(sample.key_expr), sample.payload.to_bytes()))
+                if not scheduled[0]:
+                    scheduled[0] = True
+                    self._handoff(drain)
 
         origin = None if local else zenoh.Locality.REMOTE
         try:
