@@ -319,6 +319,14 @@ def router(
 def gateway(
     site: SiteArg,
     shards: Annotated[int, typer.Option(min=1, help="Tracking shards to spread vehicles over")] = 1,
+    instance: Annotated[
+        str,
+        typer.Option(help="This gateway's name (its journal and liveliness token); unique"),
+    ] = "0",
+    journal_capacity: Annotated[
+        int,
+        typer.Option(min=1, help="Accepted occupancy reports kept in full for recovery"),
+    ] = 200_000,
     connect: ConnectOpt = None,
 ) -> None:
     """The gateway: validates field reports, routes them on, publishes refusals."""
@@ -329,7 +337,9 @@ def gateway(
     configure_logging("gateway")
 
     async def main(bus: Any) -> None:
-        await GatewayService(s, bus, shards=shards).run()
+        await GatewayService(
+            s, bus, shards=shards, instance=instance, journal_capacity=journal_capacity
+        ).run()
 
     raise typer.Exit(serve("gateway", main, _bus_settings(connect)))
 

@@ -18,9 +18,12 @@ for each entry, heartbeat and recovered page, what to apply and what to ask for:
 - a new epoch (the gateway restarted) while entries of the old one were known to be
   missing, or a gateway gone while they were, cannot be recovered: the sensors last heard
   through that gateway are to be marked unknown until their next report
-  (``Decision.doubt_gateways``), never left showing a state that may be stale. (What a
-  gateway published after its last heartbeat and before a crash, if the link lost it too,
-  is not known to be missing: a heartbeat a second bounds that window.)
+  (``Decision.doubt_gateways``), never left showing a state that may be stale. So does a
+  new epoch replacing a cursor restored from the database before anything of its own
+  epoch was heard: the gateway restarted while this service was down, and what it
+  accepted last before that is unknowable. (What a gateway published after its last
+  heartbeat and before a crash, if the link lost it too, is not known to be missing: a
+  heartbeat a second bounds that window.)
 
 The follower is pure: the service does the I/O (queries, the database) and feeds it.
 """
@@ -91,8 +94,10 @@ class JournalFollower:
         if old is not None:
             self.epoch_changes += 1
             c = old.cursor
-            # entries of the old run known to be missing: lost with it
-            if c.applied < c.head_seen or old.pending:
+            # entries of the old run known to be missing, or a run never heard from since
+            # the cursor was restored (its last entries may have come while this service
+            # was down): lost with it, or maybe
+            if c.applied < c.head_seen or old.pending or not old.checked:
                 self.unrecoverable += max(c.head_seen - c.applied, 0)
                 out.doubt_gateways.append(gateway)
         f = _Follow(Cursor(gateway, epoch), checked=True)

@@ -131,3 +131,13 @@ def test_an_unreachable_gateway_with_a_gap_doubts_its_sensors_once() -> None:
     assert f.unreachable(GW).doubt_gateways == [GW]
     assert f.unreachable(GW).doubt_gateways == []
     assert f.recovery(1) == []
+
+
+def test_a_restored_cursor_whose_gateway_restarted_meanwhile_doubts_its_sensors() -> None:
+    f = JournalFollower([Cursor(GW, 5, 4, 4)], grace_ms=0)
+    new = Journal(epoch=9)
+    d = f.on_head(_head(new), 0)  # the old run was never heard from: its tail is unknowable
+    assert d.doubt_gateways == [GW] and f.cursor(GW) == Cursor(GW, 9, 0, 0)
+    # once its own run has been heard from, a later restart that left nothing behind is clean
+    f.on_head(JournalHead(gateway=GW, epoch=9, head=0, ts_ms=1), 1)
+    assert f.on_head(JournalHead(gateway=GW, epoch=12, head=0, ts_ms=2), 2).doubt_gateways == []
