@@ -107,8 +107,10 @@ def run(work: Path, console: Console, only: list[str] | None = None) -> dict[str
         result.name = name
         results.append(result)
     table = Table(title="fault scenarios")
-    for col in ("scenario", "kind", "recovery s", "sent", "accepted", "applied", "lost"):
-        table.add_column(col, justify="left" if col in ("scenario", "kind") else "right")
+    table.add_column("scenario", no_wrap=True)
+    table.add_column("kind")
+    for col in ("recovery s", "sent", "accepted", "applied", "lost"):
+        table.add_column(col, justify="right")
     for r in results:
         table.add_row(
             r.name,
