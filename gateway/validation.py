@@ -137,10 +137,12 @@ class SeqGuard:
         recent[seq] = digest
         if seq > top:
             top = seq
-            floor = top - self.window
-            if len(recent) > self.window:
-                for old in [s for s in recent if s <= floor]:
-                    del recent[old]
+            # numbers below the window are refused whatever they say: forget them in one
+            # sweep once twice the window is held (amortised O(1) a message, where a sweep
+            # at every message once the window is full costs O(window) each)
+            if len(recent) > 2 * self.window:
+                floor = top - self.window
+                recent = {s: d for s, d in recent.items() if s > floor}
         self._seen[source] = (top, recent)
         return None
 

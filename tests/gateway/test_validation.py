@@ -119,6 +119,17 @@ def test_seq_window_is_bounded() -> None:
     assert g.check("a", 0, b"new") is None
 
 
+def test_a_long_stream_costs_the_same_per_message_and_holds_at_most_twice_the_window() -> None:
+    g = SeqGuard(window=64, max_sources=1)
+    sizes = []
+    for s in range(10_000):
+        assert g.check("a", s, s.to_bytes(4, "big")) is None
+        sizes.append(len(g._seen["a"][1]))
+    assert max(sizes) <= 2 * 64 + 1 and min(sizes[1000:]) >= 64
+    assert g.check("a", 9_999 - 64, b"other") == Reason.REPLAYED_SEQ  # past the window
+    assert g.check("a", 9_990, (9_990).to_bytes(4, "big")) == Reason.DUPLICATE
+
+
 @settings(max_examples=200, deadline=None)
 @given(st.binary(max_size=600))
 def test_arbitrary_bytes_never_crash_and_are_refused_with_a_reason(site: Site, data: bytes) -> None:
