@@ -312,7 +312,7 @@ async def _open_own_bus(factory: Callable[[], Awaitable[Bus]] | None) -> Bus | N
 async def _refresh_snapshots(app: FastAPI, hub: Hub) -> None:
     """A fresh snapshot of every zone, panel and ``all`` topic to its clients, one ask each."""
     from services.api.hub import Client
-    from services.api.ws import _snapshot
+    from services.api.ws import snapshot
 
     topics = {
         t for c in hub.clients for t in c.topics if t.partition(":")[0] in ("zone", "panel", "all")
@@ -322,7 +322,7 @@ async def _refresh_snapshots(app: FastAPI, hub: Hub) -> None:
         if not members:
             continue
         collector = Client(next(iter(members)).principal, queue_size=1_000_000)
-        await _snapshot(app, collector, topic)
+        await snapshot(app, collector, topic)
         frames = list(collector.queue)
         for c in hub.subscribers([topic]):
             for f in frames:

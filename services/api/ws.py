@@ -39,7 +39,7 @@ from services.api.live import LiveState
 from services.bus.base import BusError
 from shared.keys import KeySpaceError, check_chunk
 
-__all__ = ["close_all", "heartbeat", "router"]
+__all__ = ["close_all", "heartbeat", "router", "snapshot"]
 
 log = logging.getLogger("parkwise.api")
 router = APIRouter()
@@ -76,7 +76,7 @@ def _topic_name(msg: ClientMessage) -> str:
     return msg.topic
 
 
-async def _snapshot(app: FastAPI, client: Client, topic: str) -> None:
+async def snapshot(app: FastAPI, client: Client, topic: str) -> None:
     """The current state of a topic, offered to the client as ordinary frames."""
     live: LiveState = app.state.live
     keys = app.state.keys
@@ -186,7 +186,7 @@ async def _subscribe(app: FastAPI, client: Client, topic: str) -> None:
     hub: Hub = app.state.hub
     hub.subscribe(client, topic)
     client.offer(_frame("subscribed", {"topic": topic}))
-    await _snapshot(app, client, topic)
+    await snapshot(app, client, topic)
 
 
 async def _handle(app: FastAPI, client: Client, text: str) -> None:
