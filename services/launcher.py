@@ -75,6 +75,7 @@ class Platform:
     console: Console = field(default_factory=lambda: Console(highlight=False))
     stop_timeout_s: float = 5.0
     env: dict[str, str] = field(default_factory=dict)  # on top of this process's environment
+    router_restarts: int = 5  # a dead router is started again this many times a minute
     procs: dict[str, subprocess.Popen[str]] = field(default_factory=dict)
     _threads: list[threading.Thread] = field(default_factory=list)
     _stopping: bool = False
@@ -101,30 +102,51 @@ class Platform:
                     raise RuntimeError(f"the router did not listen on {self.endpoint}") from None
                 time.sleep(0.05)
 
-    def start(self) -> None:
+    def _spawn(self, i: int, spec: ServiceSpec) -> None:
         env = {
             **os.environ,
             "PARKWISE_BUS_CONNECT": f'["{self.endpoint}"]',
             "PYTHONUNBUFFERED": "1",
             **self.env,
         }
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", *spec.args],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=env,
+            start_new_session=True,
+        )
+        self.procs[spec.name] = proc
+        t = threading.Thread(target=self._pump, args=(spec.name, COLOURS[i % 6], proc), daemon=True)
+        t.start()
+        self._threads.append(t)
+        if spec.name == "router":
+            self._wait_for_router()
+
+    def start(self) -> None:
         for i, spec in enumerate(self.services):
-            proc = subprocess.Popen(
-                [sys.executable, "-m", "services.cli", *spec.args],
-                stdout=subprocess.PIPE,
-                stderr=subprocess.STDOUT,
-                text=True,
-                env=env,
-                start_new_session=True,
-            )
-            self.procs[spec.name] = proc
-            t = threading.Thread(
-                target=self._pump, args=(spec.name, COLOURS[i % 6], proc), daemon=True
-            )
-            t.start()
-            self._threads.append(t)
-            if spec.name == "router":
-                self._wait_for_router()
+            self._spawn(i, spec)
+
+    def _restart_router(self, code: int, restarts: list[float]) -> bool:
+        """A router that died is started again (the services reconnect by themselves),
+        at most ``router_restarts`` times a minute; whether it was."""
+        now = time.monotonic()
+        restarts[:] = [t for t in restarts if now - t < 60.0]
+        if len(restarts) >= self.router_restarts:
+            return False
+        restarts.append(now)
+        self.console.print(
+            f"[bold red]router exited with status {code}[/]: starting it again"
+            " (the services reconnect by themselves)"
+        )
+        i, spec = next((i, s) for i, s in enumerate(self.services) if s.name == "router")
+        try:
+            self._spawn(i, spec)
+        except RuntimeError as exc:
+            self.console.print(f"[bold red]{exc}[/]")
+            return False
+        return True
 
     def watch(self, for_seconds: float | None = None) -> int:
         """Until a stop signal, a service's death or ``for_seconds``; the exit status."""
@@ -132,16 +154,20 @@ class Platform:
         previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
         deadline = None if for_seconds is None else time.monotonic() + for_seconds
         status = 0
+        router_restarts: list[float] = []
         try:
             while not stop.is_set():
-                for name, proc in self.procs.items():
+                for name, proc in list(self.procs.items()):
                     code = proc.poll()
-                    if code is not None and not (name == "feed" and code == 0):
-                        self.console.print(
-                            f"[bold red]{name} exited with status {code}[/]: stopping the platform"
-                        )
-                        status = code or 1
-                        stop.set()
+                    if code is None or (name == "feed" and code == 0):
+                        continue
+                    if name == "router" and self._restart_router(code, router_restarts):
+                        continue
+                    self.console.print(
+                        f"[bold red]{name} exited with status {code}[/]: stopping the platform"
+                    )
+                    status = code or 1
+                    stop.set()
                 if deadline is not None and time.monotonic() >= deadline:
                     break
                 stop.wait(0.2)

@@ -6,6 +6,8 @@ import os
 import socket
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 from rich.console import Console
@@ -75,3 +77,66 @@ def test_a_service_that_dies_is_reported_and_stops_the_platform(tmp_path: Path) 
     text = (tmp_path / "out.txt").read_text()
     assert status != 0 and "broken exited with status" in text
     assert all(p.poll() is not None for p in platform.procs.values())
+
+
+def test_a_router_that_dies_is_started_again_and_the_services_reconnect(tmp_path: Path) -> None:
+    """``parkwise run``'s router is killed: the launcher starts it again on the same port,
+    the gateway (a client of it) reconnects by itself, and the platform goes on."""
+    endpoint = _free_endpoint()
+    console = Console(file=(tmp_path / "out.txt").open("w"), width=200)
+    specs = [
+        ServiceSpec("router", ("router", "--listen", endpoint)),
+        ServiceSpec("gateway", ("gateway", "uab-campus")),
+    ]
+    platform = Platform(specs, endpoint, console=console)
+    platform.start()
+    first = platform.procs["router"]
+    seen: dict[str, object] = {}
+
+    def fault() -> None:  # the launcher watches from the main thread (it takes SIGTERM)
+        time.sleep(4)  # the gateway connected
+        first.kill()
+        deadline = time.monotonic() + 15
+        while platform.procs["router"] is first or not _listening(endpoint):
+            if time.monotonic() > deadline:
+                return
+            time.sleep(0.1)
+        seen["restarted"] = True
+        seen["gateway_back"] = _gateway_alive(endpoint)
+        seen["gateway_running"] = platform.procs["gateway"].poll() is None
+
+    helper = threading.Thread(target=fault)
+    helper.start()
+    status = platform.watch(for_seconds=20)
+    helper.join(30)
+    console.file.close()
+    text = (tmp_path / "out.txt").read_text()
+    assert seen == {"restarted": True, "gateway_back": True, "gateway_running": True}, text[-3000:]
+    assert status == 0 and "router exited with status" in text and "starting it again" in text
+    assert all(p.poll() is not None for p in platform.procs.values())
+
+
+def _listening(endpoint: str) -> bool:
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    with socket.socket() as s:
+        s.settimeout(0.2)
+        return s.connect_ex((host, int(port))) == 0
+
+
+def _gateway_alive(endpoint: str, timeout_s: float = 10.0) -> bool:
+    import asyncio
+
+    from services.bus import BusSettings
+    from services.bus.zenoh_bus import ZenohBus
+    from shared.keys import SiteKeys
+
+    async def check() -> bool:
+        async with await ZenohBus.open(BusSettings(connect=[endpoint])) as bus:
+            watch = bus.watch_liveliness(SiteKeys("uab-campus").alive_watch("gateway"))
+            try:
+                event = await asyncio.wait_for(watch.recv(), timeout_s)
+            except TimeoutError:
+                return False
+            return event.alive
+
+    return asyncio.run(check())
