@@ -194,17 +194,20 @@ class JournalFollower:
         return None if f is None else f.cursor.applied
 
     def unreachable(self, gateway: str) -> Decision:
-        """The gateway does not answer and is not alive: its gap cannot be recovered."""
+        """The gateway does not answer and is not alive: its gap (or a restored cursor's
+        unknown tail) cannot be recovered, and it is not asked again."""
         out = Decision()
         f = self._follow.get(gateway)
-        if f is not None and (f.cursor.applied < f.cursor.head_seen or f.pending):
+        if f is None:
+            return out
+        if f.cursor.applied < f.cursor.head_seen or f.pending or not f.checked:
             self.unrecoverable += max(f.cursor.head_seen - f.cursor.applied, 0)
             out.doubt_gateways.append(gateway)
-            # the old run is over for us: what comes next from it starts a new cursor
-            f.cursor.head_seen = f.cursor.applied
-            f.pending.clear()
-            f.behind_since_ms = None
-            f.checked = True
+        # nothing more to ask it: what comes next from it (its run, or a new one) is new
+        f.cursor.head_seen = f.cursor.applied
+        f.pending.clear()
+        f.behind_since_ms = None
+        f.checked = True
         return out
 
     def _drain(self, f: _Follow, out: Decision) -> None:

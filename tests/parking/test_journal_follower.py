@@ -141,3 +141,10 @@ def test_a_restored_cursor_whose_gateway_restarted_meanwhile_doubts_its_sensors(
     # once its own run has been heard from, a later restart that left nothing behind is clean
     f.on_head(JournalHead(gateway=GW, epoch=9, head=0, ts_ms=1), 1)
     assert f.on_head(JournalHead(gateway=GW, epoch=12, head=0, ts_ms=2), 2).doubt_gateways == []
+
+
+def test_a_restored_cursor_of_a_gateway_that_is_gone_is_doubted_then_left_alone() -> None:
+    f = JournalFollower([Cursor(GW, 5, 4, 4)], grace_ms=0)
+    assert f.recovery(0) == [(GW, 5, 4)]
+    assert f.unreachable(GW).doubt_gateways == [GW]
+    assert f.recovery(1) == []  # not asked again
