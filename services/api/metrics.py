@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 __all__ = ["ApiMetrics"]
 
 
 class ApiMetrics:
-    """Request latency, WebSocket clients and frames, bus traffic, rejects."""
+    """Request latency, WebSocket clients and frames, bus traffic, rejects, and the parking
+    service's recovery state (database backlog and outages, journal gaps)."""
 
     def __init__(self) -> None:
         self.registry = CollectorRegistry()
@@ -49,9 +52,55 @@ class ApiMetrics:
             ["topic", "outcome"],
             registry=r,
         )
+        # the parking service's recovery state, asked of it at each scrape
+        self.parking_up = Gauge(
+            "parkwise_parking_up", "Whether the parking service answered this scrape", registry=r
+        )
+        self.writer_backlog = Gauge(
+            "parkwise_parking_db_backlog",
+            "Database writes the parking service holds, not yet committed",
+            registry=r,
+        )
+        self.db_down = Gauge(
+            "parkwise_parking_db_down",
+            "Whether the parking service cannot reach its database right now",
+            registry=r,
+        )
+        self.db_outages = Gauge(
+            "parkwise_parking_db_outages",
+            "Database outages the parking service waited out since it started",
+            registry=r,
+        )
+        self.journal = Gauge(
+            "parkwise_parking_journal_entries",
+            "Occupancy journal entries since the parking service started, by outcome"
+            " (recovered after a gap, unrecoverable, duplicate)",
+            ["outcome"],
+            registry=r,
+        )
+        self.journal_lag = Gauge(
+            "parkwise_parking_journal_lag",
+            "Entries a gateway's journal holds that the parking service has not applied yet",
+            ["gateway"],
+            registry=r,
+        )
         self.rejects = Counter(
             "parkwise_api_field_rejects_total",
             "Refused field messages seen on the bus, by kind and reason",
             ["kind", "reason"],
             registry=r,
         )
+
+    def set_parking(self, journal: dict[str, Any] | None) -> None:
+        """The parking service's ``query/state/journal`` answer (None: it did not answer)."""
+        self.parking_up.set(journal is not None)
+        if journal is None:
+            return
+        writer = journal.get("writer", {})
+        self.writer_backlog.set(writer.get("backlog", 0))
+        self.db_down.set(writer.get("down_s") is not None)
+        self.db_outages.set(writer.get("outages", 0))
+        for outcome in ("recovered", "unrecoverable", "duplicates"):
+            self.journal.labels(outcome).set(journal.get(outcome, 0))
+        for c in journal.get("cursors", []):
+            self.journal_lag.labels(c["gateway"]).set(max(c["head_seen"] - c["applied"], 0))

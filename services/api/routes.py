@@ -757,4 +757,13 @@ async def metrics(request: Request) -> Response:
         counts[c.principal.role] += 1
     for role, n in counts.items():
         m.ws_clients.labels(role).set(n)
+    journal: dict[str, Any] | None = None
+    try:
+        replies = await state.bus.query(state.keys.state("journal"), timeout_s=1.0)
+        ok = [r for r in replies if not r.error]
+        if ok:
+            journal = orjson.loads(ok[0].payload)[0]
+    except (BusError, orjson.JSONDecodeError, IndexError, TypeError):
+        journal = None
+    m.set_parking(journal)
     return Response(generate_latest(m.registry), media_type=CONTENT_TYPE_LATEST)

@@ -191,6 +191,10 @@ async def test_operations(tmp_path: Path) -> None:
         zones = 'route="/api/v1/zones",status="200"'
         assert f'parkwise_api_request_seconds_count{{method="GET",{zones}}} 1.0' in text
         assert "parkwise_api_ws_clients" in text and "parkwise_api_bus_queries_total" in text
+        # the parking service's recovery state, asked of it at the scrape
+        assert "parkwise_parking_up 1.0" in text and "parkwise_parking_db_down 0.0" in text
+        assert "parkwise_parking_db_backlog 0.0" in text
+        assert 'parkwise_parking_journal_entries{outcome="unrecoverable"} 0.0' in text
 
 
 async def test_not_ready_without_parking(tmp_path: Path) -> None:
@@ -203,3 +207,4 @@ async def test_not_ready_without_parking(tmp_path: Path) -> None:
         assert r.status_code == 503 and r.json()["parking"] is False
         z = await s.client.get("/api/v1/zones", headers=s.operator)
         assert z.status_code == 503
+        assert "parkwise_parking_up 0.0" in (await s.client.get("/metrics")).text
