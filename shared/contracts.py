@@ -71,6 +71,15 @@ class ContractError(ValueError):
 class _Contract(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", strict=False, allow_inf_nan=False)
 
+    @field_validator("v", mode="before", check_fields=False)
+    @classmethod
+    def _version_is_an_integer(cls, value: object) -> object:
+        # the schema version is taken as sent: ``true`` and ``1.0`` equal 1 in Python, and
+        # are not version 1
+        if type(value) is not int:
+            raise ValueError("v must be the integer 1")
+        return value
+
 
 class RssiReading(_Contract):
     """The signal strength one base station received from one spot sensor."""

@@ -127,3 +127,12 @@ def test_encode_then_decode_is_identity(
 ) -> None:
     r = RssiReport(station=station, vehicle=vehicle, seq=seq, ts_ms=ts, readings=tuple(rs))
     assert decode(RssiReport, encode(r)) == r
+
+
+@pytest.mark.parametrize("version", ["true", "1.0", "2", '"1"'])
+def test_the_schema_version_is_the_integer_1_as_sent(version: str) -> None:
+    for kind, firmware in ((RssiReport, FIRMWARE_RSSI), (OccupancyReport, FIRMWARE_OCC)):
+        payload = firmware.replace(b'"v": 1', b'"v": ' + version.encode())
+        with pytest.raises(ContractError) as err:
+            decode(kind, payload)
+        assert err.value.reason == "schema" and "v" in err.value.detail
