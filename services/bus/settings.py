@@ -78,6 +78,7 @@ class BusSettings(BaseSettings):
     lease_s: float = Field(default=3.0, ge=0.5, le=3600)
     query_timeout_s: float = Field(default=3.0, gt=0, le=3600)
     queue_size: int = Field(default=1024, ge=1, le=10_000_000)
+    max_publishers: int = Field(default=8192, ge=1, le=1_000_000)
 
     @field_validator("connect", "listen", mode="before")
     @classmethod

@@ -22,10 +22,15 @@ is done here once:
   queryable; which one wins is a race). Either marker is removed, and raised as
   ``QueryTimeout`` when nothing else came back. Concurrent queries are bounded by the
   default executor's threads.
-- Publishers are declared once per (key, reliability) and reused (an LRU of
-  ``max_publishers``). ``reliable=True`` uses ``CongestionControl.BLOCK``: a full
-  transmit queue blocks ``publish`` (back-pressure on the loop, bounded by Zenoh's
-  ``wait_before_close``) instead of losing the message; ``reliable=False`` uses ``DROP``.
+- Publishers are declared once per (key, reliability) and reused, up to
+  ``max_publishers`` (``BusSettings.max_publishers``). A declared publisher puts in about
+  1.5 us, a session's ``put`` on a key takes about 25 us, and declaring costs more the
+  more are declared (about 50 us with 1,000, 900 us with 10,000), so a full cache never
+  churns: a new key takes the place of the least recently used publisher only if that one
+  has been idle for ``publisher_idle_s``, else it is put through the session.
+  ``reliable=True`` uses ``CongestionControl.BLOCK``: a full transmit queue blocks
+  ``publish`` (back-pressure on the loop, bounded by Zenoh's ``wait_before_close``) instead
+  of losing the message; ``reliable=False`` uses ``DROP``.
 - ``close()`` undeclares everything and closes the session (in a thread). Zenoh runs
   Python callbacks on non-daemon threads, so a session left open hangs interpreter exit
   (``threading`` joins those threads first). As a safety net for a service that dies
@@ -52,6 +57,7 @@ import collections
 import contextlib
 import logging
 import threading
+import time
 from collections.abc import Callable
 from types import TracebackType
 from typing import Any, Self
@@ -162,6 +168,10 @@ def _convert_reply(reply: Any) -> Reply | None:
     return Reply(None, payload, ok=False)
 
 
+def _congestion(reliable: bool) -> Any:
+    return zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP
+
+
 class ZenohBus:
     """The ``Bus`` over one Zenoh session; see the module docstring."""
 
@@ -172,7 +182,8 @@ class ZenohBus:
         *,
         queue_size: int = 1024,
         query_timeout_s: float = 3.0,
-        max_publishers: int = 1024,
+        max_publishers: int = 8192,
+        publisher_idle_s: float = 60.0,
     ) -> None:
         self._session = session
         self._loop = loop
@@ -180,7 +191,11 @@ class ZenohBus:
         self.queue_size = queue_size
         self.query_timeout_s = query_timeout_s
         self._max_publishers = max_publishers
-        self._publishers: collections.OrderedDict[tuple[str, bool], Any] = collections.OrderedDict()
+        self._publisher_idle_s = publisher_idle_s
+        # (key, reliable) -> (publisher, last use, monotonic s), least recently used first
+        self._publishers: collections.OrderedDict[tuple[str, bool], tuple[Any, float]] = (
+            collections.OrderedDict()
+        )
         self._subs: set[Subscription[Sample] | Subscription[LivelinessEvent]] = set()
         self._declarations: set[Token | Queryable] = set()
         self._tasks: set[asyncio.Task[None]] = set()
@@ -206,6 +221,7 @@ class ZenohBus:
             asyncio.get_running_loop(),
             queue_size=settings.queue_size,
             query_timeout_s=settings.query_timeout_s,
+            max_publishers=settings.max_publishers,
         )
 
     @property
@@ -230,29 +246,39 @@ class ZenohBus:
     # --- publish ------------------------------------------------------------------------
 
     def _publisher(self, key: str, reliable: bool) -> Any:
+        """The declared publisher of ``key``, or None if the cache is full of busy ones."""
         slot = (key, reliable)
-        publisher = self._publishers.get(slot)
-        if publisher is not None:
+        now = time.monotonic()
+        cached = self._publishers.get(slot)
+        if cached is not None:
+            self._publishers[slot] = (cached[0], now)
             self._publishers.move_to_end(slot)
-            return publisher
+            return cached[0]
         check_key(key)
-        congestion = zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP
+        if len(self._publishers) >= self._max_publishers:
+            oldest_slot, (oldest, used) = next(iter(self._publishers.items()))
+            if now - used < self._publisher_idle_s:
+                return None
+            del self._publishers[oldest_slot]
+            self._undeclare(oldest, "publisher")
         try:
-            publisher = self._session.declare_publisher(key, congestion_control=congestion)
+            publisher = self._session.declare_publisher(
+                key, congestion_control=_congestion(reliable)
+            )
         except zenoh.ZError as exc:
             raise BusError(f"cannot declare a publisher on {key!r}: {exc}") from exc
-        self._publishers[slot] = publisher
-        if len(self._publishers) > self._max_publishers:
-            _, oldest = self._publishers.popitem(last=False)
-            self._undeclare(oldest, "publisher")
+        self._publishers[slot] = (publisher, now)
         return publisher
 
     async def publish(self, key: str, payload: bytes, *, reliable: bool = True) -> None:
-        """Publish on ``key`` through its (cached) publisher."""
+        """Publish on ``key`` through its (cached) publisher, or the session's ``put``."""
         self._check_open()
         publisher = self._publisher(key, reliable)
         try:
-            publisher.put(payload)
+            if publisher is not None:
+                publisher.put(payload)
+            else:
+                self._session.put(key, payload, congestion_control=_congestion(reliable))
         except zenoh.ZError as exc:
             raise BusError(f"cannot publish on {key!r}: {exc}") from exc
 
@@ -485,7 +511,7 @@ class ZenohBus:
         if self._tasks:
             await asyncio.gather(*self._tasks, return_exceptions=True)
         while self._publishers:
-            _, publisher = self._publishers.popitem()
+            _, (publisher, _used) = self._publishers.popitem()
             self._undeclare(publisher, "publisher")
         _open_sessions.discard(self._session)
         try:

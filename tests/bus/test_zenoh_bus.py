@@ -450,22 +450,29 @@ def test_publishers_are_declared_once_per_key_and_reused() -> None:
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         listen = BusSettings(mode="peer", listen=[endpoint], connect=[])
         async with await ZenohBus.open(listen) as a:
-            bus = ZenohBus(a.session, asyncio.get_running_loop(), max_publishers=2)
+            bus = ZenohBus(
+                a.session, asyncio.get_running_loop(), max_publishers=2, publisher_idle_s=0.5
+            )
             sub = a.subscribe("pub/*")
             for _ in range(3):
                 await bus.publish("pub/a", b"1")
-            first = bus._publishers[("pub/a", True)]
+            first = bus._publishers[("pub/a", True)][0]
             await bus.publish("pub/a", b"1")
-            assert bus._publishers[("pub/a", True)] is first
+            assert bus._publishers[("pub/a", True)][0] is first
             await bus.publish("pub/b", b"2", reliable=False)
-            drop = bus._publishers[("pub/b", False)]
+            drop = bus._publishers[("pub/b", False)][0]
             assert drop.congestion_control == zenoh.CongestionControl.DROP
             assert first.congestion_control == zenoh.CongestionControl.BLOCK
-            await bus.publish("pub/c", b"3")  # evicts the least recently used, pub/a
-            assert list(bus._publishers) == [("pub/b", False), ("pub/c", True)]
-            await bus.publish("pub/a", b"4")  # declared again, still delivered
-            got = [(await asyncio.wait_for(sub.recv(), WAIT_S)).payload for _ in range(7)]
-            assert got == [b"1", b"1", b"1", b"1", b"2", b"3", b"4"]
+            # full of publishers in use: a new key goes through the session, nothing churns
+            await bus.publish("pub/c", b"3")
+            assert list(bus._publishers) == [("pub/a", True), ("pub/b", False)]
+            await asyncio.sleep(0.6)  # pub/a idle: the next new key takes its place
+            await bus.publish("pub/b", b"4", reliable=False)
+            await bus.publish("pub/d", b"5")
+            assert list(bus._publishers) == [("pub/b", False), ("pub/d", True)]
+            await bus.publish("pub/a", b"6")  # through the session, still delivered
+            got = [(await asyncio.wait_for(sub.recv(), WAIT_S)).payload for _ in range(9)]
+            assert got == [b"1", b"1", b"1", b"1", b"2", b"3", b"4", b"5", b"6"]
 
     run(body())
 
