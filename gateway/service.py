@@ -15,7 +15,9 @@ For every message under ``parkwise/<site>/field/**``:
 
 It declares the liveliness token ``.../alive/gateway/<instance>`` and answers
 ``.../query/state/rejects`` with its counts since start (accepted, refused by
-kind and reason) and the most recent refusals.
+kind and reason, and the messages on keys outside the key space: ``bad_keys``, a
+malformed field key, and ``ignored_keys``, a key of no field kind) and the most recent
+refusals.
 """
 
 from __future__ import annotations
@@ -176,6 +178,9 @@ class GatewayService:
                     "accepted_rssi": self.counters["accepted_rssi"],
                     "accepted_occupancy": self.counters["accepted_occupancy"],
                     "refused": sum(self.refused.values()),
+                    # messages on keys outside the key space: no source to refuse to
+                    "bad_keys": self.counters["bad_keys"],
+                    "ignored_keys": self.counters["ignored_keys"],
                     "by_reason": by_reason,
                     "recent": [r.model_dump(mode="json") for r in reversed(self.recent)],
                 }

@@ -323,6 +323,12 @@ class RejectsOut(BaseModel):
     accepted_rssi: int
     accepted_occupancy: int
     refused: int
+    bad_keys: int = Field(
+        default=0, description="Field messages on malformed keys (counted, no source to refuse)"
+    )
+    ignored_keys: int = Field(
+        default=0, description="Messages under field/ on a key of no field kind (counted)"
+    )
     by_reason: list[RejectCount]
     recent: list[Reject]
     model_config = _examples(
@@ -332,6 +338,8 @@ class RejectsOut(BaseModel):
             "accepted_rssi": 120433,
             "accepted_occupancy": 5120,
             "refused": 7,
+            "bad_keys": 0,
+            "ignored_keys": 0,
             "by_reason": [{"kind": "rssi", "reason": "unknown_sensor", "count": 7}],
             "recent": [
                 {

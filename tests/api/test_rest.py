@@ -145,6 +145,7 @@ async def test_panels_rejects_operator_actions_and_audit(tmp_path: Path) -> None
         c, op = s.client, s.operator
         await _occupy_all_but(s, {"S03"})
         await s.field.publish(KEYS.rssi_report("obu-1"), b"{broken")
+        await s.field.publish("parkwise/uab-campus/field/rssi/obu é", b"{}")  # no identifier
         await asyncio.sleep(0.02)
         panels = (await c.get("/api/v1/panels", headers=op)).json()
         assert [p["panel"] for p in panels] == ["P1"]
@@ -153,6 +154,7 @@ async def test_panels_rejects_operator_actions_and_audit(tmp_path: Path) -> None
         rej = (await c.get("/api/v1/rejects", headers=op)).json()
         assert rej["refused"] == 1 and rej["by_reason"][0]["reason"] == "malformed_json"
         assert rej["accepted_occupancy"] == 20
+        assert (rej["bad_keys"], rej["ignored_keys"]) == (1, 0)
         closed = await c.post(
             "/api/v1/spots/A03/close", json={"reason": "works; lane 2"}, headers=op
         )
