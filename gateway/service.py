@@ -35,7 +35,7 @@ import orjson
 
 from gateway.journal import Journal, entry_bytes, page_bytes
 from gateway.validation import FieldValidator, GatewayLimits, Refusal
-from services.bus import Bus, Query, QueryRefused
+from services.bus import Bus, BusError, Query, QueryRefused
 from shared.contracts import JournalHead, Reject, encode
 from shared.keys import KeySpaceError, SiteKeys, parse_occupancy_report, parse_rssi_report
 from shared.site import Site
@@ -212,7 +212,11 @@ class GatewayService:
     async def _heartbeats(self) -> None:
         key = self.keys.journal_head(self.instance)
         while True:
-            await self.bus.publish(key, self.head())
+            try:
+                await self.bus.publish(key, self.head())
+            except BusError as exc:  # the next one goes out anyway: they are what shows a gap
+                self.counters["heartbeat_errors"] += 1
+                log.warning("journal heartbeat not sent", extra={"error": str(exc)})
             await asyncio.sleep(self.heartbeat_ms / 1000)
 
     async def run(self) -> None:
