@@ -41,7 +41,7 @@ import logging
 import time
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TypeVar
 
 import orjson
@@ -51,10 +51,9 @@ from sqlalchemy.orm import Session
 from services.bus import Bus, BusError, Query, QueryRefused, Sample
 from services.parking.guidance import GuidanceEngine, PanelBoard
 from services.parking.journal import Cursor, Decision, JournalFollower
-from services.parking.occupancy import OccupancyBook, SpotChange, SpotRecord
+from services.parking.occupancy import OccupancyBook, SpotChange
 from services.parking.store import (
     AuditRecord,
-    CursorRecord,
     SensorRecord,
     SpotEvent,
     TrackPoint,
@@ -134,7 +133,7 @@ class OccupancyWrite:
     site_id: str
     events: list[SpotEvent]
     sensors: dict[str, SensorRecord]
-    cursors: dict[str, CursorRecord]
+    cursors: dict[str, Cursor]  # copies, as they were when the batch was applied
     now_ms: int
 
     def merge(self, later: object) -> bool:
@@ -177,6 +176,8 @@ class ParkingService:
         self.clock_ms = clock_ms
         self.book = OccupancyBook.from_site(site)
         self.via: dict[str, str] = {}  # sensor -> the gateway of its last accepted report
+        self.spot_ms: dict[str, int] = {}  # spot -> the time of its last change
+        self._written: dict[str, Cursor] = {}  # the cursors last queued for the database
         with Session(engine) as s, s.begin():
             load_site(s, site, clock_ms())
         cursors = self._restore()
@@ -199,37 +200,24 @@ class ParkingService:
         self._sampled_ms: dict[str, int] = {}
         self._history: list[TrackPoint] = []
         self._pruned_ms = 0
-        self.spot_ms: dict[str, int] = {
-            spot: ms for spot, (_, ms) in self._stored_spots.items() if ms > 0
-        }
         self.counters: Counter[str] = Counter()
 
     def _restore(self) -> list[Cursor]:
-        """The book, the sensors' gateways and the journal cursors, as the database has them."""
+        """The book, the sensors' gateways, the spots' change times and the journal cursors,
+        as the database has them; the cursors are returned."""
         with Session(self.db) as s:
-            sensors = read_sensors(s, self.site.id)
+            sensors = [
+                r
+                for r in read_sensors(s, self.site.id)
+                if r.record.sensor in self.site.sensor_index
+            ]
             cursors = read_cursors(s, self.site.id)
-            self._stored_spots = spot_states(s, self.site.id)
-        known = self.site.sensor_index
-        self.book.restore(
-            (
-                SpotRecord(
-                    spot=r.spot,
-                    sensor=r.sensor,
-                    closed=r.closed,
-                    occupied=r.last_occupied,
-                    last_seq=r.last_seq,
-                    last_ts_ms=r.last_seen_ms,
-                    battery_v=r.battery_v,
-                    doubtful=r.doubtful,
-                )
-                for r in sensors
-                if r.sensor in known
-            ),
-            self.clock_ms(),
-        )
-        self.via = {r.sensor: r.via for r in sensors if r.via is not None and r.sensor in known}
-        return [Cursor(c.gateway, c.epoch, c.applied, c.head_seen) for c in cursors]
+            stored = spot_states(s, self.site.id)
+        self.book.restore((r.record for r in sensors), self.clock_ms())
+        self.via = {r.record.sensor: r.via for r in sensors if r.via is not None}
+        self.spot_ms = {spot: ms for spot, (_, ms) in stored.items() if ms > 0}
+        self._written = {c.gateway: replace(c) for c in cursors}
+        return cursors
 
     # -- occupancy -------------------------------------------------------------------------
 
@@ -284,27 +272,13 @@ class ParkingService:
             touched.add(entry.report.sensor)
             changes.extend(result.changes)
         self.counters["entries_applied"] += len(decision.apply)
-        records = [self._sensor_record(s) for s in sorted(touched)]
-        cursors = [
-            CursorRecord(c.gateway, c.epoch, c.applied, c.head_seen)
-            for c in self.follower.cursors()
-        ]
+        records = [SensorRecord(self.book.record(s), self.via.get(s)) for s in sorted(touched)]
+        # the cursors that moved since they were last queued for the database, as they are
+        # now (copies: the follower moves on while the write waits)
+        cursors = [replace(c) for c in self.follower.cursors() if self._written.get(c.gateway) != c]
+        self._written.update((c.gateway, c) for c in cursors)
         await self._commit(changes, records, cursors)
         return changes
-
-    def _sensor_record(self, sensor: str) -> SensorRecord:
-        r = self.book.record(sensor)
-        return SensorRecord(
-            sensor=sensor,
-            spot=r.spot,
-            last_seen_ms=r.last_ts_ms,
-            last_seq=r.last_seq,
-            last_occupied=r.occupied,
-            battery_v=r.battery_v,
-            via=self.via.get(sensor),
-            doubtful=r.doubtful,
-            closed=r.closed,
-        )
 
     def journal_stats(self) -> dict[str, object]:
         """The journal cursors, what recovery did, and the database writer's state."""
@@ -361,7 +335,7 @@ class ParkingService:
         self,
         changes: Sequence[SpotChange],
         sensors: Sequence[SensorRecord] = (),
-        cursors: Sequence[CursorRecord] = (),
+        cursors: Sequence[Cursor] = (),
     ) -> None:
         if not changes and not sensors and not cursors:
             return
@@ -370,7 +344,7 @@ class ParkingService:
             OccupancyWrite(
                 self.site.id,
                 events,
-                {r.sensor: r for r in sensors},
+                {r.record.sensor: r for r in sensors},
                 {c.gateway: c for c in cursors},
                 self.clock_ms(),
             )

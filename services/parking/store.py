@@ -21,6 +21,7 @@ from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
 
+from services.parking.journal import Cursor
 from services.parking.models import (
     AuditRow,
     JournalCursorRow,
@@ -32,11 +33,11 @@ from services.parking.models import (
     TrackPointRow,
     ZoneRow,
 )
+from services.parking.occupancy import SpotRecord
 from shared.site import Site
 
 __all__ = [
     "AuditRecord",
-    "CursorRecord",
     "SensorRecord",
     "SpotEvent",
     "TrackPoint",
@@ -251,17 +252,11 @@ def apply_events(session: Session, site_id: str, events: Iterable[SpotEvent]) ->
 
 @dataclass(frozen=True)
 class SensorRecord:
-    """A sensor's last accepted report, as a restart needs it, and its spot's operator flag."""
+    """What a restart needs of a sensor: its spot's book record, and the gateway its last
+    report came through."""
 
-    sensor: str
-    spot: str
-    last_seen_ms: int | None
-    last_seq: int | None
-    last_occupied: bool | None
-    battery_v: float | None
-    via: str | None
-    doubtful: bool
-    closed: bool = False
+    record: SpotRecord
+    via: str | None = None
 
 
 def write_sensors(session: Session, site_id: str, records: Sequence[SensorRecord]) -> None:
@@ -273,16 +268,16 @@ def write_sensors(session: Session, site_id: str, records: Sequence[SensorRecord
         [
             {
                 "site_id": site_id,
-                "id": r.sensor,
-                "spot_id": r.spot,
-                "last_seen_ms": r.last_seen_ms,
-                "last_seq": r.last_seq,
-                "last_occupied": r.last_occupied,
-                "battery_v": r.battery_v,
-                "via": r.via,
-                "doubtful": r.doubtful,
+                "id": s.record.sensor,
+                "spot_id": s.record.spot,
+                "last_seen_ms": s.record.last_ts_ms,
+                "last_seq": s.record.last_seq,
+                "last_occupied": s.record.occupied,
+                "battery_v": s.record.battery_v,
+                "via": s.via,
+                "doubtful": s.record.doubtful,
             }
-            for r in records
+            for s in records
         ],
         ["site_id", "id"],
         columns,
@@ -295,33 +290,23 @@ def read_sensors(session: Session, site_id: str) -> list[SensorRecord]:
     closed = {spot: is_closed for spot, is_closed in rows.tuples()}
     return [
         SensorRecord(
-            r.id,
-            r.spot_id,
-            r.last_seen_ms,
-            r.last_seq,
-            r.last_occupied,
-            r.battery_v,
+            SpotRecord(
+                spot=r.spot_id,
+                sensor=r.id,
+                closed=bool(closed.get(r.spot_id, False)),
+                occupied=r.last_occupied,
+                last_seq=r.last_seq,
+                last_ts_ms=r.last_seen_ms,
+                battery_v=r.battery_v,
+                doubtful=r.doubtful,
+            ),
             r.via,
-            r.doubtful,
-            bool(closed.get(r.spot_id, False)),
         )
         for r in session.scalars(select(SensorRow).where(SensorRow.site_id == site_id))
     ]
 
 
-@dataclass(frozen=True)
-class CursorRecord:
-    """How far one gateway's occupancy journal has been applied."""
-
-    gateway: str
-    epoch: int
-    applied: int
-    head_seen: int
-
-
-def write_cursors(
-    session: Session, site_id: str, cursors: Sequence[CursorRecord], now_ms: int
-) -> None:
+def write_cursors(session: Session, site_id: str, cursors: Sequence[Cursor], now_ms: int) -> None:
     """Store the journal cursors (upsert)."""
     _upsert(
         session,
@@ -342,10 +327,10 @@ def write_cursors(
     )
 
 
-def read_cursors(session: Session, site_id: str) -> list[CursorRecord]:
+def read_cursors(session: Session, site_id: str) -> list[Cursor]:
     """Every stored journal cursor of the site."""
     rows = session.scalars(select(JournalCursorRow).where(JournalCursorRow.site_id == site_id))
-    return [CursorRecord(r.gateway, r.epoch, r.applied, r.head_seen) for r in rows]
+    return [Cursor(r.gateway, r.epoch, r.applied, r.head_seen) for r in rows]
 
 
 def spot_states(session: Session, site_id: str) -> dict[str, tuple[str, int]]:

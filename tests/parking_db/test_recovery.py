@@ -148,6 +148,10 @@ def test_entries_lost_on_the_link_are_recovered_by_the_running_service(engine: E
         await _until(lambda: (c := parking.follower.cursor("0")) is not None and c.applied == 140)
         await parking.writer.flush()
         assert dropped == 40 and parking.follower.recovered >= dropped
+        # heartbeats that move nothing write nothing
+        writes = parking.writer.written + parking.writer.merged + parking.writer.backlog
+        await asyncio.sleep(0.3)  # six heartbeats
+        assert parking.writer.written + parking.writer.merged + parking.writer.backlog == writes
         await _stop(p_task)
         await _stop(gw_task)
 
