@@ -415,20 +415,15 @@ class TrackingService:
             with contextlib.suppress(TimeoutError):
                 batch.append(await asyncio.wait_for(events.get(), wait))
         # ticks on a fixed grid: a report waits for the next tick boundary (on average
-        # half a tick), not a whole tick after it arrived
+        # half a tick), not a whole tick after it arrived; what comes meanwhile queues up
+        # and is taken at the boundary (no wake-up per report)
         loop = asyncio.get_running_loop()
         tick = self.tick_ms / 1000.0
-        deadline = (math.floor(loop.time() / tick) + 1) * tick
-        while True:
-            while not events.empty():
-                batch.append(events.get_nowait())
-            rest = deadline - loop.time()
-            if rest <= 0:
-                break
-            try:
-                batch.append(await asyncio.wait_for(events.get(), rest))
-            except TimeoutError:
-                break
+        rest = (math.floor(loop.time() / tick) + 1) * tick - loop.time()
+        if rest > 0:
+            await asyncio.sleep(rest)
+        while not events.empty():
+            batch.append(events.get_nowait())
         return batch
 
     async def _tick(self, batch: Sequence[tuple[EventKind, int, Any]]) -> None:
