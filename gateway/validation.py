@@ -27,25 +27,78 @@ within the last ``seq_window`` numbers of that source. Memory is bounded: ``seq_
 digests per source, and at most ``max_sources`` sources (the least recently heard are
 forgotten first).
 
+RSSI reports, the bulk of field traffic, take a fast path first: one msgspec decode into
+``AcceptedRssi`` and the site checks on it. The fast path only ever accepts; whatever it
+does not accept goes through the full path (orjson, the pydantic contract, the checks in
+order above), which gives the reason. Both paths accept exactly the same reports (a test
+runs every hostile and generated message through each).
+
 Pure: no I/O; the caller passes the gateway time ``now_ms``.
 """
 
 from __future__ import annotations
 
-import hashlib
+import re
 from collections import Counter, OrderedDict
+from collections.abc import Hashable
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import TypeVar
+from typing import Annotated, Literal, TypeVar
 
+import msgspec
 import orjson
 
 from shared.contracts import ContractError, OccupancyReport, RssiReport, validate
 from shared.site import Site
 
-__all__ = ["FieldValidator", "GatewayLimits", "Reason", "Refusal", "SeqGuard"]
+__all__ = [
+    "AcceptedReading",
+    "AcceptedRssi",
+    "FieldValidator",
+    "GatewayLimits",
+    "Reason",
+    "Refusal",
+    "SeqGuard",
+]
 
 M = TypeVar("M", RssiReport, OccupancyReport)
+
+# shared.contracts.Identifier, checked on the fast path for the station and the vehicle (a
+# sensor id is checked against the site, whose ids are identifiers)
+_IDENTIFIER = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.:-]{0,63}")
+_Str64 = Annotated[str, msgspec.Meta(min_length=1, max_length=64)]
+
+
+class AcceptedReading(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """One reading of an accepted RSSI report."""
+
+    sensor: _Str64
+    rssi_dbm: float
+
+
+class AcceptedRssi(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """An accepted RSSI report: the fields of ``RssiReport``, checked, without a model."""
+
+    station: _Str64
+    vehicle: _Str64
+    seq: Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1)]
+    ts_ms: Annotated[int, msgspec.Meta(ge=0, le=2**53 - 1)]
+    readings: Annotated[tuple[AcceptedReading, ...], msgspec.Meta(max_length=4096)]
+    v: Literal[1] = 1
+
+    @classmethod
+    def of(cls, report: RssiReport) -> AcceptedRssi:
+        return cls(
+            report.station,
+            report.vehicle,
+            report.seq,
+            report.ts_ms,
+            tuple(AcceptedReading(r.sensor, float(r.rssi_dbm)) for r in report.readings),
+            report.v,
+        )
+
+
+_RSSI_DECODER = msgspec.json.Decoder(AcceptedRssi)
 
 
 class Reason(StrEnum):
@@ -113,14 +166,19 @@ class _RefusedError(Exception):
 
 
 class SeqGuard:
-    """Per-source sequence numbers seen recently, with the digest of each message."""
+    """Per-source sequence numbers seen recently, with the digest of each message.
+
+    A digest is any value equal for the same message (the gateway uses a hash of its
+    content): it only tells a duplicate from another message re-using a number, both of
+    which are refused, so a collision cannot let a message through.
+    """
 
     def __init__(self, window: int, max_sources: int) -> None:
         self.window = window
         self.max_sources = max_sources
-        self._seen: OrderedDict[str, tuple[int, dict[int, bytes]]] = OrderedDict()
+        self._seen: OrderedDict[str, tuple[int, dict[int, Hashable]]] = OrderedDict()
 
-    def check(self, source: str, seq: int, digest: bytes) -> Reason | None:
+    def check(self, source: str, seq: int, digest: Hashable) -> Reason | None:
         """``None`` and remember the message if it is new; else why it is refused."""
         entry = self._seen.get(source)
         if entry is None:
@@ -150,8 +208,11 @@ class SeqGuard:
 class FieldValidator:
     """Validates field messages against the contracts, a site and the limits."""
 
-    def __init__(self, site: Site, limits: GatewayLimits | None = None) -> None:
+    def __init__(
+        self, site: Site, limits: GatewayLimits | None = None, *, fast: bool = True
+    ) -> None:
         self.site = site
+        self.fast = fast
         self.limits = limits or GatewayLimits()
         self.sensors = frozenset(s.id for s in site.sensors)
         self.counters: Counter[str] = Counter()
@@ -161,42 +222,71 @@ class FieldValidator:
 
     def check_rssi(
         self, payload: bytes, now_ms: int, station: str | None = None
-    ) -> RssiReport | Refusal:
-        """An accepted RSSI report, or the refusal; ``station`` is the one its key names."""
+    ) -> AcceptedRssi | Refusal:
+        """The accepted RSSI report, or the refusal; ``station`` is the one its key names."""
         try:
-            report = self._parse(payload, RssiReport)
-            if station is not None and report.station != station:
-                raise _RefusedError(
-                    Reason.SOURCE_MISMATCH,
-                    f"station {report.station!r} on the key of {station!r}",
-                    station,
-                )
-            lim = self.limits
-            if len(report.readings) > lim.max_readings:
-                raise _RefusedError(
-                    Reason.TOO_MANY_READINGS,
-                    f"{len(report.readings)} readings > {lim.max_readings}",
-                    report.station,
-                )
-            lo, hi, known = lim.rssi_min_dbm, lim.rssi_max_dbm, self.sensors
-            for r in report.readings:
-                # a chained comparison is False for NaN and infinities too
-                if not lo <= r.rssi_dbm <= hi:
-                    raise _RefusedError(
-                        Reason.RSSI_OUT_OF_RANGE,
-                        f"sensor {r.sensor}: {r.rssi_dbm} dBm",
-                        report.station,
-                    )
-                if r.sensor not in known:
-                    raise _RefusedError(
-                        Reason.UNKNOWN_SENSOR, f"sensor {r.sensor!r}", report.station
-                    )
-            self._check_clock(report.ts_ms, now_ms, report.station)
-            self._check_seq(self._stations, report.station, report.seq)
+            report = self._fast_rssi(payload, now_ms, station) if self.fast else None
+            if report is None:
+                report = self._full_rssi(payload, now_ms, station)
+            # equal content, whatever its JSON spacing or key order, is an equal (hashable) struct
+            self._check_seq(self._stations, report.station, report.seq, hash(report))
         except _RefusedError as exc:
             return self._refuse("rssi", exc)
         self.counters["accepted_rssi"] += 1
         return report
+
+    def _fast_rssi(self, payload: bytes, now_ms: int, station: str | None) -> AcceptedRssi | None:
+        """The report if every check but the sequence number passes, else ``None``."""
+        lim = self.limits
+        if len(payload) > lim.max_payload_bytes:
+            return None
+        try:
+            report = _RSSI_DECODER.decode(payload)
+        except msgspec.DecodeError:
+            return None
+        if (
+            (station is not None and report.station != station)
+            or len(report.readings) > lim.max_readings
+            or not lim.max_past_skew_ms >= now_ms - report.ts_ms >= -lim.max_future_skew_ms
+            or _IDENTIFIER.fullmatch(report.station) is None
+            or _IDENTIFIER.fullmatch(report.vehicle) is None
+        ):
+            return None
+        lo, hi, known = lim.rssi_min_dbm, lim.rssi_max_dbm, self.sensors
+        for r in report.readings:
+            if not lo <= r.rssi_dbm <= hi or r.sensor not in known:
+                return None
+        return report
+
+    def _full_rssi(self, payload: bytes, now_ms: int, station: str | None) -> AcceptedRssi:
+        """Every check but the sequence number, in order: the report, or the first refusal."""
+        report = self._parse(payload, RssiReport)
+        if station is not None and report.station != station:
+            raise _RefusedError(
+                Reason.SOURCE_MISMATCH,
+                f"station {report.station!r} on the key of {station!r}",
+                station,
+            )
+        lim = self.limits
+        if len(report.readings) > lim.max_readings:
+            raise _RefusedError(
+                Reason.TOO_MANY_READINGS,
+                f"{len(report.readings)} readings > {lim.max_readings}",
+                report.station,
+            )
+        lo, hi, known = lim.rssi_min_dbm, lim.rssi_max_dbm, self.sensors
+        for r in report.readings:
+            # a chained comparison is False for NaN and infinities too
+            if not lo <= r.rssi_dbm <= hi:
+                raise _RefusedError(
+                    Reason.RSSI_OUT_OF_RANGE,
+                    f"sensor {r.sensor}: {r.rssi_dbm} dBm",
+                    report.station,
+                )
+            if r.sensor not in known:
+                raise _RefusedError(Reason.UNKNOWN_SENSOR, f"sensor {r.sensor!r}", report.station)
+        self._check_clock(report.ts_ms, now_ms, report.station)
+        return AcceptedRssi.of(report)
 
     def check_occupancy(
         self, payload: bytes, now_ms: int, sensor: str | None = None
@@ -215,7 +305,7 @@ class FieldValidator:
                     Reason.UNKNOWN_SENSOR, f"sensor {report.sensor!r}", report.sensor
                 )
             self._check_clock(report.ts_ms, now_ms, report.sensor)
-            self._check_seq(self._sensors, report.sensor, report.seq)
+            self._check_seq(self._sensors, report.sensor, report.seq, hash(self._canonical))
         except _RefusedError as exc:
             return self._refuse("occupancy", exc)
         self.counters["accepted_occupancy"] += 1
@@ -254,8 +344,7 @@ class FieldValidator:
                 source,
             )
 
-    def _check_seq(self, guard: SeqGuard, source: str, seq: int) -> None:
-        digest = hashlib.blake2b(self._canonical, digest_size=8).digest()
+    def _check_seq(self, guard: SeqGuard, source: str, seq: int, digest: Hashable) -> None:
         reason = guard.check(source, seq, digest)
         if reason is not None:
             raise _RefusedError(reason, f"seq {seq} of {source}", source)

@@ -154,12 +154,13 @@ def bench_accuracy(
 
 @bench_app.command("gateway")
 def bench_gateway(
-    reports: Annotated[int, typer.Option(min=100)] = 20_000,
+    reports: Annotated[int, typer.Option(min=100, help="Reports per round")] = 20_000,
+    rounds: Annotated[int, typer.Option(min=1, help="Alternating rounds of each relay")] = 3,
 ) -> None:
     """Accepted reports per second through the gateway against a bare Zenoh relay."""
     from services.bench import gateway
 
-    emit_json_line(gateway.run(reports=reports, console=Console()))
+    emit_json_line(gateway.run(reports=reports, rounds=rounds, console=Console()))
 
 
 @bench_app.command("faults")

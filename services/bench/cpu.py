@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["diff", "snapshot"]
+__all__ = ["diff", "process_seconds", "snapshot"]
 
 _TICK = os.sysconf("SC_CLK_TCK")
 
@@ -25,6 +25,12 @@ def _stat(pid: int) -> tuple[int, float] | None:
         return None
     fields = text[text.rindex(")") + 2 :].split()  # after "pid (comm) "
     return int(fields[1]), (int(fields[11]) + int(fields[12])) / _TICK
+
+
+def process_seconds(pid: int) -> float:
+    """CPU seconds so far of one process (its threads included); 0 if it is gone."""
+    st = _stat(pid)
+    return 0.0 if st is None else st[1]
 
 
 def _name(pid: int) -> str:

@@ -6,7 +6,9 @@ the real gateway (``parkwise gateway``). The bench process publishes the same va
 reports to each, as fast as the bus takes them, and counts what comes out on the
 measurement keys: throughput from the first publish to the last receipt, and the reports
 lost. Both relays are the same kind of process on the same bus adapter, so the ratio is
-what validation costs.
+what validation costs. The CPU time the relaying process spent per report is printed too:
+when the relay keeps up with the publisher, the throughput is the publisher's and the
+CPU time is what tells the two apart.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import asyncio
 import os
 import signal
 import socket
+import statistics
 import subprocess
 import sys
 import time
@@ -24,6 +27,7 @@ import orjson
 from rich.console import Console
 from rich.table import Table
 
+from services.bench import cpu
 from services.bus import BusSettings
 from services.bus.zenoh_bus import ZenohBus
 from shared.keys import SiteKeys
@@ -79,8 +83,9 @@ async def _relay(endpoint: str) -> None:
 
 
 async def _measure(
-    endpoint: str, payloads: list[tuple[str, bytes]], timeout_s: float
-) -> tuple[float, int]:
+    endpoint: str, payloads: list[tuple[str, bytes]], timeout_s: float, relay_pid: int
+) -> tuple[float, int, float]:
+    """Reports per second out of the relay, reports lost, and its CPU us per report."""
     keys = SiteKeys(SITE_ID)
     bus = await ZenohBus.open(BusSettings(connect=[endpoint]))
     try:
@@ -90,6 +95,7 @@ async def _measure(
         while time.monotonic() < probe_deadline:  # the relay's output reaches us too
             if await bus.wait_for_subscribers(keys.measurement_in_shard(0, "x"), timeout_s=1):
                 break
+        cpu0 = cpu.process_seconds(relay_pid)
         t0 = time.perf_counter()
         for key, payload in payloads:
             await bus.publish(key, payload)
@@ -106,7 +112,8 @@ async def _measure(
                 break
             got += 1
             last = time.perf_counter()
-        return got / max(last - t0, 1e-9), len(payloads) - got
+        spent = cpu.process_seconds(relay_pid) - cpu0
+        return got / max(last - t0, 1e-9), len(payloads) - got, spent / max(got, 1) * 1e6
     finally:
         await bus.close()
 
@@ -117,45 +124,71 @@ def _start(args: list[str], env: dict[str, str]) -> subprocess.Popen[bytes]:
     )
 
 
-def run(reports: int = 20_000, console: Console | None = None) -> dict[str, Any]:
-    """Bare relay first, then the gateway, on the same payloads; the figures."""
+def run(reports: int = 20_000, rounds: int = 3, console: Console | None = None) -> dict[str, Any]:
+    """Bare relay and gateway in turn, ``rounds`` times, on the same payloads; the figures.
+
+    The rounds alternate (relay, gateway, relay, ...) so that a change of the machine's load
+    falls on both; each figure is the median over the rounds, and the ratio is of medians.
+    """
     console = console or Console()
     endpoint = _free_endpoint()
     env = {**os.environ, "PARKWISE_BUS_CONNECT": f'["{endpoint}"]'}
     router = _start(["-m", "services.bus.router", "--listen", endpoint], env)
-    results: dict[str, tuple[float, int]] = {}
+    relays = {
+        "bare relay": ["-m", "services.bench.gateway", endpoint],
+        "gateway": ["-m", "services.cli", "gateway", SITE_ID, "--connect", endpoint],
+    }
+    results: dict[str, list[tuple[float, int, float]]] = {name: [] for name in relays}
     try:
         time.sleep(1.0)
-        for name, args in (
-            ("bare relay", ["-m", "services.bench.gateway", endpoint]),
-            ("gateway", ["-m", "services.cli", "gateway", SITE_ID, "--connect", endpoint]),
-        ):
-            proc = _start(args, env)
-            try:
-                payloads = _payloads(reports, time.time_ns() // 1_000_000)
-                results[name] = asyncio.run(_measure(endpoint, payloads, timeout_s=120))
-            finally:
-                proc.send_signal(signal.SIGTERM)
+        for _ in range(rounds):
+            for name, args in relays.items():
+                proc = _start(args, env)
                 try:
-                    proc.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+                    payloads = _payloads(reports, time.time_ns() // 1_000_000)
+                    results[name].append(
+                        asyncio.run(_measure(endpoint, payloads, timeout_s=120, relay_pid=proc.pid))
+                    )
+                finally:
+                    proc.send_signal(signal.SIGTERM)
+                    try:
+                        proc.wait(timeout=10)
+                    except subprocess.TimeoutExpired:
+                        proc.kill()
     finally:
         router.send_signal(signal.SIGTERM)
         router.wait(timeout=10)
-    table = Table(title=f"gateway throughput, {reports} RSSI reports of 16 readings")
-    for col in ("relay", "reports/s", "lost"):
+    table = Table(
+        title=f"gateway throughput, {reports} RSSI reports of 16 readings, "
+        f"median of {rounds} alternating rounds"
+    )
+    for col in ("relay", "reports/s", "rounds", "lost", "CPU us/report"):
         table.add_column(col)
-    for name, (rate, lost) in results.items():
-        table.add_row(name, f"{rate:,.0f}", str(lost))
+    med: dict[str, tuple[float, int, float]] = {}
+    for name, rows in results.items():
+        rates = [r[0] for r in rows]
+        med[name] = (
+            statistics.median(rates),
+            sum(r[1] for r in rows),
+            statistics.median(r[2] for r in rows),
+        )
+        table.add_row(
+            name,
+            f"{med[name][0]:,.0f}",
+            " ".join(f"{r:,.0f}" for r in rates),
+            str(med[name][1]),
+            f"{med[name][2]:.1f}",
+        )
     console.print(table)
-    gw, bare = results["gateway"], results["bare relay"]
+    gw, bare = med["gateway"], med["bare relay"]
     return {
         "bench": "gateway",
         "accepted_per_s": round(gw[0], 1),
         "bare_relay_per_s": round(bare[0], 1),
         "ratio": round(gw[0] / bare[0], 3),
         "lost": gw[1],
+        "cpu_us_per_report": round(gw[2], 1),
+        "bare_relay_cpu_us_per_report": round(bare[2], 1),
     }
 
 

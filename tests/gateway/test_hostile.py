@@ -21,7 +21,15 @@ from typer.testing import CliRunner
 from gateway.service import GatewayService
 from gateway.validation import FieldValidator, Reason, Refusal
 from services.bench import hostile
-from services.bench.hostile import Hostile, ValidTraffic, classify, corpus, derive, generate
+from services.bench.hostile import (
+    Accepted,
+    Hostile,
+    ValidTraffic,
+    classify,
+    corpus,
+    derive,
+    generate,
+)
 from services.bus import MemoryBus, MemoryNetwork
 from shared.contracts import Reject, decode
 from shared.keys import SiteKeys
@@ -83,6 +91,36 @@ def test_generated_items_are_refused_with_their_reason_and_reproducible(site: Si
     assert [(i.name, i.source, i.payload) for i in again.bad] == [
         (i.name, i.source, i.payload) for i in gen.bad
     ]
+
+
+def _outcomes(v: FieldValidator, items: list[Hostile], sent: list[Accepted]) -> list[object]:
+    out: list[object] = []
+    for acc in sent:
+        r = _check(v, acc.kind, acc.source, acc.payload)
+        out.append(("refused", r.reason, r.detail) if isinstance(r, Refusal) else "accepted")
+    for item in items:
+        r = _check(v, item.kind, item.source, item.payload)
+        out.append(("refused", r.reason, r.detail) if isinstance(r, Refusal) else "accepted")
+    return out
+
+
+def test_the_fast_path_accepts_exactly_what_the_full_path_accepts(site: Site) -> None:
+    """The same messages in the same order through both: the same outcome, reason and detail."""
+    sensors = [s.id for s in site.sensors]
+    traffic = ValidTraffic(sensors, random.Random(5))
+    sent = [traffic.next(NOW) for _ in range(300)] + [e(NOW) for e in traffic.edge_cases()]
+    rng = random.Random(6)
+    items = [
+        derive(i, traffic.base(i.kind), rng) if i.derive else i
+        for i in corpus(NOW, sensors) + generate(1_500, 11, NOW, sensors).bad
+    ]
+    # replays of what was accepted, and of each item, exercise the sequence numbers
+    items += [Hostile(a.name, a.kind, a.source, a.payload, Reason.DUPLICATE) for a in sent[:50]]
+    fast, full = FieldValidator(site), FieldValidator(site, fast=False)
+    got_fast, got_full = _outcomes(fast, items, sent), _outcomes(full, items, sent)
+    assert got_fast == got_full
+    assert got_fast.count("accepted") >= len(sent)
+    assert fast.counters == full.counters
 
 
 _FINGERPRINT = """

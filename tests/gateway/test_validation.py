@@ -9,8 +9,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gateway.validation import FieldValidator, GatewayLimits, Reason, Refusal, SeqGuard
-from shared.contracts import OccupancyReport, RssiReport
+from gateway.validation import (
+    AcceptedRssi,
+    FieldValidator,
+    GatewayLimits,
+    Reason,
+    Refusal,
+    SeqGuard,
+)
+from shared.contracts import OccupancyReport
 from shared.site import Site, load_site
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -74,12 +81,12 @@ def test_bad_rssi_reports_are_refused_with_their_reason(
     out = v.check_rssi(payload, NOW)
     assert isinstance(out, Refusal) and out.reason == reason and out.detail
     assert v.counters[f"refused_{reason}"] == 1
-    assert isinstance(v.check_rssi(rssi(seq=2), NOW), RssiReport)  # the next good one passes
+    assert isinstance(v.check_rssi(rssi(seq=2), NOW), AcceptedRssi)  # the next good one passes
 
 
 def test_duplicates_and_replayed_seq(site: Site) -> None:
     v = FieldValidator(site)
-    assert isinstance(v.check_rssi(rssi(seq=5), NOW), RssiReport)
+    assert isinstance(v.check_rssi(rssi(seq=5), NOW), AcceptedRssi)
     same = v.check_rssi(rssi(seq=5), NOW)
     assert isinstance(same, Refusal) and same.reason == Reason.DUPLICATE
     # the same message with other JSON spacing is still the same message
@@ -89,9 +96,9 @@ def test_duplicates_and_replayed_seq(site: Site) -> None:
     replay = v.check_rssi(rssi(seq=5, ts=NOW + 1000), NOW)
     assert isinstance(replay, Refusal) and replay.reason == Reason.REPLAYED_SEQ
     # reordering is fine: an unseen lower seq is accepted once
-    assert isinstance(v.check_rssi(rssi(seq=3), NOW), RssiReport)
+    assert isinstance(v.check_rssi(rssi(seq=3), NOW), AcceptedRssi)
     # another station has its own numbering
-    assert isinstance(v.check_rssi(rssi(seq=5, station="obu-2"), NOW), RssiReport)
+    assert isinstance(v.check_rssi(rssi(seq=5, station="obu-2"), NOW), AcceptedRssi)
 
 
 def test_occupancy_reports(site: Site) -> None:
@@ -135,7 +142,7 @@ def test_a_long_stream_costs_the_same_per_message_and_holds_at_most_twice_the_wi
 def test_arbitrary_bytes_never_crash_and_are_refused_with_a_reason(site: Site, data: bytes) -> None:
     v = FieldValidator(site, GatewayLimits())
     for out in (v.check_rssi(data, NOW), v.check_occupancy(data, NOW)):
-        assert isinstance(out, Refusal | RssiReport | OccupancyReport)
+        assert isinstance(out, Refusal | AcceptedRssi | OccupancyReport)
         if isinstance(out, Refusal):
             assert out.reason in set(Reason) and out.detail
 
@@ -155,4 +162,4 @@ def test_arbitrary_json_never_crashes(site: Site, doc: object) -> None:
         return
     v = FieldValidator(site)
     out = v.check_rssi(payload, NOW)
-    assert isinstance(out, Refusal | RssiReport)
+    assert isinstance(out, Refusal | AcceptedRssi)

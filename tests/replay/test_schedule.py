@@ -14,7 +14,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from gateway.validation import FieldValidator
+from gateway.validation import FieldValidator, Refusal
 from services.replay.demo import write_demo_trace
 from services.replay.schedule import (
     MAX_SEQ,
@@ -198,7 +198,7 @@ def test_two_rewritten_loops_pass_the_gateway(tmp_path: Path) -> None:
                     continue
                 check = validator.check_rssi if kind == "rssi" else validator.check_occupancy
                 out: object = check(body, stamp)
-                if not isinstance(out, RssiReport | OccupancyReport):
+                if isinstance(out, Refusal):
                     refused.append(out)
         assert refused == []
         assert validator.counters["accepted_rssi"] == 2 * scan.counts["rssi"]
@@ -217,6 +217,6 @@ def test_without_fresh_seq_the_second_loop_is_refused(tmp_path: Path) -> None:
             stamp = WALL0 + loop * 20_000 + t_ms
             seq = seq_of(payload)
             out = validator.check_rssi(orjson.dumps(rewrite(payload, ts_ms=stamp, seq=seq)), stamp)
-            if not isinstance(out, RssiReport):
+            if isinstance(out, Refusal):
                 reasons.add(str(out.reason))
     assert reasons == {"replayed_seq"}
