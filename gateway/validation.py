@@ -165,6 +165,14 @@ class _RefusedError(Exception):
         self.source = source
 
 
+def _check_source(what: str, named: str, on_key: str | None) -> None:
+    """The station or sensor a payload names must be the one of its key (when known)."""
+    if on_key is not None and named != on_key:
+        raise _RefusedError(
+            Reason.SOURCE_MISMATCH, f"{what} {named!r} on the key of {on_key!r}", on_key
+        )
+
+
 class SeqGuard:
     """Per-source sequence numbers seen recently, with the digest of each message.
 
@@ -261,12 +269,7 @@ class FieldValidator:
     def _full_rssi(self, payload: bytes, now_ms: int, station: str | None) -> AcceptedRssi:
         """Every check but the sequence number, in order: the report, or the first refusal."""
         report = self._parse(payload, RssiReport)
-        if station is not None and report.station != station:
-            raise _RefusedError(
-                Reason.SOURCE_MISMATCH,
-                f"station {report.station!r} on the key of {station!r}",
-                station,
-            )
+        _check_source("station", report.station, station)
         lim = self.limits
         if len(report.readings) > lim.max_readings:
             raise _RefusedError(
@@ -294,12 +297,7 @@ class FieldValidator:
         """An accepted occupancy report, or the refusal; ``sensor`` is the one its key names."""
         try:
             report = self._parse(payload, OccupancyReport)
-            if sensor is not None and report.sensor != sensor:
-                raise _RefusedError(
-                    Reason.SOURCE_MISMATCH,
-                    f"sensor {report.sensor!r} on the key of {sensor!r}",
-                    sensor,
-                )
+            _check_source("sensor", report.sensor, sensor)
             if report.sensor not in self.sensors:
                 raise _RefusedError(
                     Reason.UNKNOWN_SENSOR, f"sensor {report.sensor!r}", report.sensor
