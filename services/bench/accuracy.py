@@ -173,12 +173,29 @@ def _nees(run: fb.BankRun, truth: FloatArray) -> FloatArray:
     return np.asarray(np.einsum("rki,rkij,rkj->rk", e, Pinv, e))
 
 
+IMM_TWO = "IMM (CV + CT)"
+# fixed-rate CT pairs the IMM may add (deg/s): urban corners are taken at about 5-30 deg/s
+TURN_SETS: tuple[tuple[float, ...], ...] = ((), (6.0,), (12.0,), (24.0,), (6.0, 12.0, 24.0))
+
+
 def section_a(runs: int, seed: int, out: Path, console: Console) -> dict[str, Any]:
     tune_runs = max(30, runs // 3)
     zt, t, Rt, truth_t = _urban(tune_runs, seed + 1)
     zs, ts, Rs, truth_s = _urban(runs, seed + 2)
     raw = fb.rmse_of(zs, truth_s, 1)
-    grids = {"KF-CV": fb.cv_grid(), "EKF-CT": fb.ct_grid(), "IMM": fb.imm_grid()}
+    grids = {
+        "KF-CV": fb.cv_grid(),
+        "EKF-CT": fb.ct_grid(),
+        IMM_TWO: fb.imm_grid(),
+        # the turn rates are chosen with the rest: none, one pair, or the ladder
+        "IMM": fb.imm_grid(
+            cv=(0.05, 0.1, 0.3),
+            ct=(0.05, 0.3, 1.0),
+            omegas=(0.03, 0.1),
+            stays=((0.95, 0.9), (0.9, 0.9), (0.8, 0.8), (0.7, 0.7)),
+            turns=TURN_SETS,
+        ),
+    }
     rows: dict[str, dict[str, Any]] = {"raw": {"rmse": raw, "params": "-"}}
     runs_out: dict[str, fb.BankRun] = {}
     for name, grid in grids.items():
@@ -197,13 +214,15 @@ def section_a(runs: int, seed: int, out: Path, console: Console) -> dict[str, An
     traj = urban_trajectory(6)
     omega = traj.sample(ts).omega_radps
     turning = np.abs(omega) > 1e-6
-    mu_ct = runs_out["IMM"].mu[:, :, 1]
     known = fb.rmse_of(_known_turn_kf(zs, ts, omega, 10.0), truth_s, 1)
-    modes = {
-        "mu_ct_turns": float(mu_ct[:, turning].mean()),
-        "mu_ct_straights": float(mu_ct[:, ~turning].mean()),
-        "known_turn_rmse": known,
-    }
+    modes: dict[str, float] = {"known_turn_rmse": known}
+    for key, name in (("two", IMM_TWO), ("imm", "IMM")):
+        mu_ct = 1.0 - runs_out[name].mu[:, :, 0]  # the CT family: all but CV
+        modes[f"{key}_mu_ct_turns"] = float(mu_ct[:, turning].mean())
+        modes[f"{key}_mu_ct_straights"] = float(mu_ct[:, ~turning].mean())
+        e2 = np.sum((runs_out[name].xy - truth_s) ** 2, axis=-1)[:, 1:]
+        modes[f"{key}_rmse_turns"] = float(np.sqrt(e2[:, turning[1:]].mean()))
+        modes[f"{key}_rmse_straights"] = float(np.sqrt(e2[:, ~turning[1:]].mean()))
     table = Table(
         title=f"(a) study simulation: sigma_z 10 m per axis, {runs} scored runs, "
         f"{tune_runs} tuning runs"
@@ -214,18 +233,22 @@ def section_a(runs: int, seed: int, out: Path, console: Console) -> dict[str, An
         table.add_row(name, f"{row['rmse']:.2f}", f"{row['rmse'] / raw:.3f}", row["params"])
     console.print(table)
     console.print(
-        f"IMM mode probability of CT: {modes['mu_ct_turns']:.2f} on turns, "
-        f"{modes['mu_ct_straights']:.2f} on straights; a KF told the true turn rate: "
+        f"on turns / on straights: RMSE {IMM_TWO} {modes['two_rmse_turns']:.2f} / "
+        f"{modes['two_rmse_straights']:.2f} m, IMM {modes['imm_rmse_turns']:.2f} / "
+        f"{modes['imm_rmse_straights']:.2f} m; mode probability of CT (the CT EKF and any "
+        f"fixed-rate pairs) {IMM_TWO} {modes['two_mu_ct_turns']:.2f} / "
+        f"{modes['two_mu_ct_straights']:.2f}, IMM {modes['imm_mu_ct_turns']:.2f} / "
+        f"{modes['imm_mu_ct_straights']:.2f}; a KF told the true turn rate: "
         f"{known:.2f} m ({known / raw:.3f} of raw)"
     )
     # shadowing sweep
-    sweep: dict[str, list[float]] = {k: [] for k in ("raw", "KF-CV", "EKF-CT", "IMM")}
+    sweep: dict[str, list[float]] = {k: [] for k in ("raw", "KF-CV", "EKF-CT", IMM_TWO)}
     sigmas = [2.0, 4.0, 6.0, 8.0, 10.0]
     sweep_runs = max(20, runs // 2)
     small = {
         "KF-CV": fb.cv_grid((0.1, 0.3, 1.0, 2.0)),
         "EKF-CT": fb.ct_grid((0.1, 0.5, 1.0), (0.01, 0.05, 0.1)),
-        "IMM": fb.imm_grid((0.1, 0.3), (0.3, 1.0), (0.03, 0.1), ((0.9, 0.9), (0.95, 0.9))),
+        IMM_TWO: fb.imm_grid((0.1, 0.3), (0.3, 1.0), (0.03, 0.1), ((0.9, 0.9), (0.95, 0.9))),
     }
     for sd in sigmas:
         zt2, t2, Rt2, tr2 = _sweep_data(max(15, sweep_runs // 3), seed + 10 + int(sd), sd)
@@ -263,9 +286,11 @@ def _describe(p: IMMParams) -> str:
     if p.models == ("ct",):
         return f"sigma_a {p.sigma_ct_mps2:g} m/s2, sigma_w {p.sigma_omega_radps2:g} rad/s2"
     M = p.transition
+    rates = [m[4:] for m in p.models if m.startswith("ct@+")]
+    turns = f"; fixed turns +-{', +-'.join(rates)} deg/s" if rates else ""
     return (
-        f"CV {p.sigma_cv_mps2:g}; CT {p.sigma_ct_mps2:g}, {p.sigma_omega_radps2:g}; "
-        f"M [[{M[0, 0]:.2f} {M[0, 1]:.2f}] [{M[1, 0]:.2f} {M[1, 1]:.2f}]]"
+        f"CV {p.sigma_cv_mps2:g}; CT {p.sigma_ct_mps2:g}, {p.sigma_omega_radps2:g}{turns}; "
+        f"stay CV {M[0, 0]:.2f}, CT {M[1, 1]:.2f}"
     )
 
 
@@ -803,11 +828,19 @@ def _markdown(
     m = a["modes"]
     lines += [
         "",
-        f"What limits the IMM here: its mean mode probability of CT is {m['mu_ct_turns']:.2f} on "
-        f"the turns and {m['mu_ct_straights']:.2f} on the straights, so with 10 m noise and "
-        "legs of 9-10 reports the likelihoods hardly tell the modes apart. A KF told the "
-        f"true turn rate of every step reaches {m['known_turn_rmse']:.2f} m "
-        f"({m['known_turn_rmse'] / a['raw']:.3f} of raw): the gap is mode and turn-rate "
+        f"{IMM_TWO} is the two-model IMM; IMM may add fixed-rate CT pairs (rates chosen "
+        "on the tuning runs with the other parameters, from none, +-6, +-12, +-24 and all "
+        "three). RMSE on the turns / on the straights: "
+        f"{IMM_TWO} {m['two_rmse_turns']:.2f} / {m['two_rmse_straights']:.2f} m, "
+        f"IMM {m['imm_rmse_turns']:.2f} / {m['imm_rmse_straights']:.2f} m. Mean mode "
+        "probability of CT (the CT EKF and the fixed-rate pairs) on the turns / on the "
+        f"straights: {IMM_TWO} {m['two_mu_ct_turns']:.2f} / {m['two_mu_ct_straights']:.2f}, "
+        f"IMM {m['imm_mu_ct_turns']:.2f} / {m['imm_mu_ct_straights']:.2f}: with 10 m noise "
+        "and legs of 9-10 reports the likelihoods hardly tell a turn from a straight. The "
+        "CT EKF learns a turn rate only over several reports, by when the turn is half "
+        "over; a fixed-rate model bends from the first report. A KF told the true turn "
+        f"rate of every step reaches {m['known_turn_rmse']:.2f} m "
+        f"({m['known_turn_rmse'] / a['raw']:.3f} of raw): what is left is mode "
         "detection, not the filters.",
         "",
         "Shadowing sweep (ML fixes from kerbside sensors every 10 m, 5 m either side):",

@@ -37,6 +37,7 @@ import numpy as np
 import numpy.typing as npt
 
 from services.tracking.filters import BatchedIMM, BatchedKF1D, IMMParams, initial_state
+from services.tracking.filters.models import model_family
 from services.tracking.lifecycle import Lifecycle, LifecycleParams, Status, TrackRecord
 from services.tracking.localization import (
     ChannelFit,
@@ -631,8 +632,14 @@ class Tracker:
             pos = x5[:, [0, 2]]
             vel = x5[:, [1, 3]]
             cov = P5[:, [0, 2]][:, :, [0, 2]]
-            names = self.imm_params.models
-            probs = [{n: float(m[j]) for j, n in enumerate(names)} for m in mu]
+            # by family: the fixed-rate turn models count as CT
+            fam = [model_family(n) for n in self.imm_params.models]
+            probs = []
+            for m in mu:
+                d: dict[str, float] = {}
+                for j, f in enumerate(fam):
+                    d[f] = d.get(f, 0.0) + float(m[j])
+                probs.append(d)
             proj = self.network.project(pos)
             near = proj.distance_m <= cfg.road_snap_m
             road = np.where(near, proj.road_idx, -1)

@@ -142,6 +142,51 @@ def test_equivalence_other_model_sets() -> None:
     check_bounds(compare_implementations(p3, 20, 80, seed=14), "IMM CV/CT/CT")
 
 
+def test_equivalence_with_fixed_rate_turns() -> None:
+    """CV, the CT EKF and a fixed-rate pair: 100 vehicles x 130 steps, as for CV/CT."""
+    M = np.full((4, 4), 0.1 / 3)
+    np.fill_diagonal(M, 0.9)
+    p = IMMParams(
+        models=("cv", "ct", "ct@+12", "ct@-12"),
+        mu0=(0.4, 0.2, 0.2, 0.2),
+        transition=M,
+        sigma_ct_mps2=0.5,
+    )
+    check_bounds(compare_implementations(p, 100, 130, seed=15), "IMM CV/CT/CT@+-12")
+
+
+def test_a_fixed_rate_model_keeps_its_rate_and_takes_the_turns() -> None:
+    """Its turn rate is never moved by an update, and it wins on a turn at about its rate."""
+    deg = np.pi / 180
+    M = np.full((3, 3), 0.05)
+    np.fill_diagonal(M, 0.9)
+    params = IMMParams(
+        models=("cv", "ct@+10", "ct@-10"), mu0=(0.8, 0.1, 0.1), transition=M, sigma_ct_mps2=0.3
+    )
+    eng = BatchedIMM(params, capacity=1)
+    idx = eng.allocate(1)
+    x0 = np.array([[0.0, 10.0, 0.0, 0.0, 0.0]])
+    eng.initiate(idx, x0, np.diag([1.0, 1.0, 1.0, 1.0, 0.01])[None])
+    state = x0[0, :4].copy()
+    for _ in range(9):  # a left turn at 10 deg/s, exact positions
+        F = np.array(
+            [
+                [1, np.sin(10 * deg) / (10 * deg), 0, -(1 - np.cos(10 * deg)) / (10 * deg)],
+                [0, np.cos(10 * deg), 0, -np.sin(10 * deg)],
+                [0, (1 - np.cos(10 * deg)) / (10 * deg), 1, np.sin(10 * deg) / (10 * deg)],
+                [0, np.sin(10 * deg), 0, np.cos(10 * deg)],
+            ]
+        )
+        state = F @ state
+        eng.predict(idx, np.ones(1))
+        eng.update(idx, state[[0, 2]][None], np.eye(2)[None] * 0.25)
+    xm, Pm = eng.model_estimates(idx)
+    assert xm[0, 1, 4] == pytest.approx(10 * deg, abs=0.0) and Pm[0, 1, 4].max() == 0.0
+    assert xm[0, 2, 4] == pytest.approx(-10 * deg, abs=0.0)
+    _, _, mu = eng.estimate(idx)
+    assert mu[0, 1] > 0.9  # the left turn
+
+
 def test_scenario_exercises_both_modes() -> None:
     """The equivalence scenario is not trivial: CT wins on turns, CV on straight stretches."""
     sc = make_turning_scenario(100, 130, seed=11, p_miss=0.15, p_zero_dt=0.05)
@@ -191,10 +236,25 @@ params_st = st.builds(
         lambda t: np.array([[t[0], 1.0 - t[0]], [1.0 - t[1], t[1]]])
     ),
 )
-any_params_st = st.one_of(
+# CV, the CT EKF and a fixed-rate pair (a fixed-rate model never converges on a straight
+# target: the combined estimate keeps its share of the turn, so that property excludes it)
+FIXED_BANK = IMMParams(
+    models=("cv", "ct", "ct@+8", "ct@-8"),
+    mu0=(0.7, 0.1, 0.1, 0.1),
+    transition=np.array(
+        [
+            [0.91, 0.03, 0.03, 0.03],
+            [0.05, 0.85, 0.05, 0.05],
+            [0.1, 0.05, 0.8, 0.05],
+            [0.1, 0.05, 0.05, 0.8],
+        ]
+    ),
+)
+converging_params_st = st.one_of(
     params_st,
     st.sampled_from([IMMParams.single("cv"), IMMParams.single("ct"), IMMParams()]),
 )
+any_params_st = st.one_of(converging_params_st, st.just(FIXED_BANK))
 
 
 @settings(max_examples=25, deadline=None)
@@ -276,7 +336,11 @@ def test_predict_dt_zero_single_model_changes_nothing(
 
 
 @settings(max_examples=25, deadline=None)
-@given(params=params_st, seed=st.integers(0, 2**31), warm=st.integers(1, 30))
+@given(
+    params=st.one_of(params_st, st.just(FIXED_BANK)),
+    seed=st.integers(0, 2**31),
+    warm=st.integers(1, 30),
+)
 def test_predict_dt_zero_imm_mixes_but_does_not_move(
     impl: str, params: IMMParams, seed: int, warm: int
 ) -> None:
@@ -352,7 +416,7 @@ def straight_run(
 
 
 @settings(max_examples=12, deadline=None)
-@given(params=any_params_st, seed=st.integers(0, 2**31), dt=st.floats(0.3, 2.0))
+@given(params=converging_params_st, seed=st.integers(0, 2**31), dt=st.floats(0.3, 2.0))
 def test_noiseless_constant_velocity_target_converges(
     impl: str, params: IMMParams, seed: int, dt: float
 ) -> None:

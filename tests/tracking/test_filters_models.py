@@ -22,6 +22,8 @@ from services.tracking.filters.models import (
     cv_process_noise_batch,
     cv_transition_matrix,
     cv_transition_matrix_batch,
+    fixed_turn_rate,
+    model_family,
 )
 
 
@@ -172,6 +174,17 @@ def test_params_defaults() -> None:
         p.transition[0, 0] = 0.5  # read-only
 
 
+def test_fixed_rate_models_are_named_by_their_rate_in_degrees_per_second() -> None:
+    assert fixed_turn_rate("ct@+12") == pytest.approx(np.radians(12.0))
+    assert fixed_turn_rate("ct@-7.5") == pytest.approx(np.radians(-7.5))
+    assert fixed_turn_rate("ct") is None and fixed_turn_rate("cv") is None
+    assert [model_family(k) for k in ("cv", "ct", "ct@+12")] == ["cv", "ct", "ct"]
+    M = np.full((3, 3), 0.1)
+    np.fill_diagonal(M, 0.8)
+    p = IMMParams(models=("cv", "ct@+12", "ct@-12"), transition=M, mu0=(0.6, 0.2, 0.2))
+    assert p.models == ("cv", "ct@+12", "ct@-12")
+
+
 def test_params_single_model() -> None:
     p = IMMParams.single("ct", sigma_ct_mps2=0.4)
     assert p.models == ("ct",) and p.mu0 == (1.0,) and p.transition.shape == (1, 1)
@@ -190,6 +203,9 @@ def test_params_single_model() -> None:
         {"mu0": (0.5, 0.6)},
         {"mu0": (1.0,)},
         {"models": ("cv", "xx")},
+        {"models": ("cv", "ct@")},
+        {"models": ("cv", "ct@ten")},
+        {"models": ("cv", "ct@+200")},  # faster than 180 deg/s
         {"models": ("cv",)},  # transition and mu0 still 2-model
         {"models": (), "transition": np.zeros((0, 0)), "mu0": ()},
     ],

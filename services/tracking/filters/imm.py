@@ -28,7 +28,8 @@ For two models, with ``d = x_1 - x_0`` and ``w = omega_1j``:
 ``x0_j = x_0 + w d`` and ``P0_j = (1 - w) P_0 + w P_1 + w (1 - w) d d'``.
 
 Each model then predicts over its own step ``T`` (``services.tracking.filters.models``), the
-CT model with its Jacobian at the mixed prior ``x0_j``. The sparse CV ``F`` is applied entry
+CT model with its Jacobian at the mixed prior ``x0_j`` (a fixed-rate CT model, ``"ct@<deg/s>"``,
+first sets its turn rate and zeroes its variance). The sparse CV ``F`` is applied entry
 by entry; for CT, ``F P F'`` is formed as ``M = F P`` (rows are combinations of the rows of
 ``P``) and then only the upper triangle of ``M F'``.
 
@@ -64,7 +65,13 @@ from typing import Protocol
 import numpy as np
 import numpy.typing as npt
 
-from services.tracking.filters.models import STATE_DIM, IMMParams, ct_coefficients
+from services.tracking.filters.models import (
+    STATE_DIM,
+    IMMParams,
+    ct_coefficients,
+    fixed_turn_rate,
+    model_family,
+)
 from services.tracking.filters.slots import SlotPool, grown
 
 __all__ = ["BatchedIMM", "IMMBank", "pack_covariance", "unpack_covariance"]
@@ -183,6 +190,18 @@ def _predict_cv(x: FloatArray, P: FloatArray, T: FloatArray, q: float) -> None:
     t *= 0.5
     P[P00] += t
     P[P22] += t
+
+
+def _hold_rate(x: FloatArray, P: FloatArray, T: FloatArray, rate: float) -> None:
+    """A fixed-rate CT model's turn rate set, with no variance, where ``T > 0`` (a step of
+    zero length stays the identity, as for CV)."""
+    if bool((T > 0.0).all()):
+        x[4] = rate
+        P[P04:] = 0.0
+    else:
+        live = T > 0.0
+        x[4] = np.where(live, rate, x[4])
+        P[P04:] *= ~live
 
 
 def _predict_ct(x: FloatArray, P: FloatArray, T: FloatArray, qa: float, qw: float) -> None:
@@ -391,6 +410,7 @@ class BatchedIMM:
     def __init__(self, params: IMMParams, capacity: int = 1024) -> None:
         self._params = params
         self._m = len(params.models)
+        self._kinds = [(model_family(k), fixed_turn_rate(k)) for k in params.models]
         self._M: FloatArray = np.array(params.transition, dtype=float)
         self._mu0: FloatArray = np.array(params.mu0, dtype=float)
         self._cbar0: FloatArray = self._mu0 @ self._M
@@ -497,11 +517,14 @@ class BatchedIMM:
             self._cbar[:, sel] = cbar
             self._mix(x, P, mu, cbar)
         prm = self._params
-        for j, kind in enumerate(prm.models):
+        for j, (kind, rate) in enumerate(self._kinds):
             if kind == "cv":
                 _predict_cv(x[j], P[j], T, prm.sigma_cv_mps2**2)
-            else:
+            elif rate is None:
                 _predict_ct(x[j], P[j], T, prm.sigma_ct_mps2**2, prm.sigma_omega_radps2**2)
+            else:  # the turn rate held: set, certain, and never moved by an update
+                _hold_rate(x[j], P[j], T, rate)
+                _predict_ct(x[j], P[j], T, prm.sigma_ct_mps2**2, 0.0)
         if not view:
             self._x[:, :, sel] = x
             self._P[:, :, sel] = P

@@ -55,6 +55,17 @@ and, for ``|theta| < 1e-3``, by their series (truncation below 1e-21 relative)::
 
 so that ``T = 0`` gives ``F = I`` and ``Q = 0`` for any ``w``.
 
+Coordinated turn at a fixed rate
+--------------------------------
+A model ``"ct@<rate>"`` (``"ct@+12"``, ``"ct@-12"``: degrees per second, positive
+counter-clockwise) is the CT model with its turn rate held at that value: before each
+prediction over ``T > 0``, ``w`` is set to the rate and its variance and covariances to
+zero, then the CT prediction runs with ``sw = 0`` (over ``T = 0`` it is the identity). It
+is the linear CT transition at a known rate, and its update never moves ``w``. Where the
+CT EKF has to learn a turn rate from several reports before it follows a turn, a pair of
+these is ready at once: an IMM of CV, the CT EKF and fixed-rate pairs switches to a turn
+as soon as the reports bend, and hands the EKF the rate through the mixing.
+
 IMM parameters
 --------------
 ``IMMParams.transition`` is row-stochastic: ``M[i, j]`` is the probability of switching from
@@ -71,6 +82,7 @@ version of each model are provided; the batched IMM engine uses ``ct_coefficient
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -96,7 +108,9 @@ __all__ = [
     "cv_process_noise_batch",
     "cv_transition_matrix",
     "cv_transition_matrix_batch",
+    "fixed_turn_rate",
     "initial_state",
+    "model_family",
 ]
 
 FloatArray = npt.NDArray[np.float64]
@@ -105,7 +119,20 @@ STATE_DIM = 5
 MEASUREMENT_MATRIX: FloatArray = np.array([[1.0, 0, 0, 0, 0], [0, 0, 1.0, 0, 0]])
 MEASUREMENT_MATRIX.setflags(write=False)
 SERIES_THRESHOLD = 1e-3
-MODEL_KINDS = ("cv", "ct")
+MODEL_KINDS = ("cv", "ct")  # and "ct@<deg/s>", a coordinated turn at a fixed rate
+_FIXED_TURN = re.compile(r"ct@([+-]?\d{1,3}(?:\.\d{1,6})?)")
+MAX_FIXED_TURN_DEGPS = 180.0
+
+
+def fixed_turn_rate(kind: str) -> float | None:
+    """The turn rate (rad/s) of a fixed-rate CT model ``"ct@<deg/s>"``; ``None`` otherwise."""
+    m = _FIXED_TURN.fullmatch(kind)
+    return None if m is None else math.radians(float(m.group(1)))
+
+
+def model_family(kind: str) -> str:
+    """``"cv"`` or ``"ct"``: a fixed-rate CT model is of the CT family."""
+    return "ct" if kind == "ct" or fixed_turn_rate(kind) is not None else kind
 
 
 # -- the CT coefficients ----------------------------------------------------------------
@@ -314,7 +341,11 @@ def _default_transition() -> FloatArray:
 
 @dataclass(frozen=True, eq=False)
 class IMMParams:
-    """Models, Markov transition matrix (row-stochastic), noises and prior of the IMM."""
+    """Models, Markov transition matrix (row-stochastic), noises and prior of the IMM.
+
+    ``models`` are ``"cv"``, ``"ct"`` and any fixed-rate ``"ct@<deg/s>"``; the fixed-rate
+    models take the CT acceleration noise ``sigma_ct_mps2``.
+    """
 
     transition: FloatArray = field(default_factory=_default_transition)
     sigma_cv_mps2: float = 1.0
@@ -333,8 +364,13 @@ class IMMParams:
         if m == 0:
             raise ValueError("at least one model is needed")
         for name in self.models:
-            if name not in MODEL_KINDS:
-                raise ValueError(f"unknown model {name!r}: expected one of {MODEL_KINDS}")
+            rate = fixed_turn_rate(name)
+            if name not in MODEL_KINDS and rate is None:
+                raise ValueError(
+                    f"unknown model {name!r}: expected one of {MODEL_KINDS} or 'ct@<deg/s>'"
+                )
+            if rate is not None and abs(math.degrees(rate)) > MAX_FIXED_TURN_DEGPS:
+                raise ValueError(f"{name}: a fixed turn rate is at most 180 deg/s")
         if M.shape != (m, m):
             raise ValueError(f"transition must be {m} x {m} for {m} model(s), got {M.shape}")
         if not np.all(np.isfinite(M)) or np.any(M < 0.0):

@@ -9,7 +9,9 @@ model, one plain filterpy filter), with the models of ``services.tracking.filter
   cannot run inside ``IMMEstimator`` (the IMM calls ``predict()`` without a control input
   and ``update(z)`` without ``HJacobian``/``Hx``): the subclass's ``predict`` applies the
   nonlinear CT transition with the Jacobian (including d/d omega) evaluated at the mixed
-  prior, and its ``update`` binds the linear ``H``.
+  prior, and its ``update`` binds the linear ``H``;
+- CT at a fixed rate (``"ct@<deg/s>"``): ``FixedTurnEKF``, the same with the turn rate set
+  and its variance zeroed before each prediction.
 
 Measurements go in as ``(2, 1)`` columns: filterpy's ``ExtendedKalmanFilter.update`` does
 not reshape ``z``, and a ``(2,)`` vector silently yields a ``(5, 2)`` state.
@@ -40,10 +42,11 @@ from services.tracking.filters.models import (
     ct_transition,
     cv_process_noise,
     cv_transition_matrix,
+    fixed_turn_rate,
 )
 from services.tracking.filters.slots import SlotPool
 
-__all__ = ["CoordinatedTurnEKF", "ReferenceBank", "ReferenceIMM"]
+__all__ = ["CoordinatedTurnEKF", "FixedTurnEKF", "ReferenceBank", "ReferenceIMM"]
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
@@ -93,6 +96,22 @@ class CoordinatedTurnEKF(ExtendedKalmanFilter):  # type: ignore[misc]
         )
 
 
+class FixedTurnEKF(CoordinatedTurnEKF):
+    """The CT model at a fixed turn rate (``"ct@<deg/s>"``): the rate is set, with no
+    variance, before each prediction of a step longer than zero, so that no update moves it."""
+
+    def __init__(self, sigma_a_mps2: float, rate_radps: float) -> None:
+        super().__init__(sigma_a_mps2, 0.0)
+        self.rate_radps = rate_radps
+
+    def predict(self, u: Any = 0) -> None:
+        if self.dt > 0.0:  # a step of zero length stays the identity, as for CV
+            self.x[4, 0] = self.rate_radps
+            self.P[4, :] = 0.0
+            self.P[:, 4] = 0.0
+        super().predict(u)
+
+
 class ReferenceIMM:
     """One vehicle's IMM (or plain KF-CV / EKF-CT) on filterpy."""
 
@@ -104,9 +123,12 @@ class ReferenceIMM:
         self.filters: list[Any] = []
         for kind in params.models:
             f: Any
+            rate = fixed_turn_rate(kind)
             if kind == "cv":
                 f = KalmanFilter(dim_x=STATE_DIM, dim_z=2)
                 f.H = np.array(MEASUREMENT_MATRIX)
+            elif rate is not None:
+                f = FixedTurnEKF(params.sigma_ct_mps2, rate)
             else:
                 f = CoordinatedTurnEKF(params.sigma_ct_mps2, params.sigma_omega_radps2)
             f.x = x0.copy()
