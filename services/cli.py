@@ -96,11 +96,28 @@ def track(
             help="Refit P0, gamma and sensor offsets from the reports as they come",
         ),
     ] = True,
+    turn_rate: Annotated[
+        list[float] | None,
+        typer.Option(
+            "--turn-rate",
+            help="With --motion imm: add a fixed-rate turn pair at this rate, deg/s (repeatable)",
+        ),
+    ] = None,
 ) -> None:
     """Track vehicles offline: the same code the tracking service runs."""
+    from services.tracking.filters import IMMParams
     from services.tracking.offline import OfflineError, track_file
+    from services.tracking.tracker import TrackerConfig
 
     s = open_site(site)
+    if turn_rate and motion != "imm":
+        err.print("[red]error:[/] --turn-rate needs --motion imm")
+        raise typer.Exit(2)
+    try:
+        config = TrackerConfig(imm=IMMParams.with_turns(turn_rate)) if turn_rate else None
+    except ValueError as exc:
+        err.print(f"[red]error:[/] {exc}")
+        raise typer.Exit(2) from exc
     try:
         summary = track_file(
             s,
@@ -113,6 +130,7 @@ def track(
             batch_ms=batch_ms,
             self_calibrate=self_calibrate,
             errors=err,
+            config=config,
         )
     except OfflineError as exc:
         err.print(f"[red]error:[/] {exc}")

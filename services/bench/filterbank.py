@@ -23,7 +23,6 @@ __all__ = [
     "ct_grid",
     "cv_grid",
     "imm_grid",
-    "imm_models",
     "kf1d_grid",
     "rmse_of",
     "run_bank",
@@ -194,11 +193,6 @@ def ct_grid(
     ]
 
 
-def imm_models(turns_degps: Sequence[float] = ()) -> tuple[str, ...]:
-    """CV, the CT EKF and a fixed-rate CT pair (left and right) for each rate given."""
-    return ("cv", "ct", *(f"ct@{s}{r:g}" for r in turns_degps for s in "+-"))
-
-
 def imm_grid(
     cv: Sequence[float] = (0.03, 0.1, 0.3),
     ct: Sequence[float] = (0.03, 0.1, 0.3, 1.0),
@@ -206,28 +200,19 @@ def imm_grid(
     stays: Sequence[tuple[float, float]] = ((0.95, 0.90), (0.98, 0.95), (0.99, 0.99), (0.9, 0.9)),
     turns: Sequence[Sequence[float]] = ((),),
 ) -> list[IMMParams]:
-    """IMMs of ``imm_models(t)`` for each ``t`` of ``turns``: CV stays CV with probability
-    ``p`` and each CT model stays with ``q``, what leaves spread evenly over the others;
-    uniform initial mode probabilities."""
-    out = []
-    for rates, a, b, w, (p, q) in itertools.product(turns, cv, ct, omegas, stays):
-        models = imm_models(rates)
-        m = len(models)
-        M = np.full((m, m), (1 - q) / (m - 1))
-        M[0, :] = (1 - p) / (m - 1)
-        np.fill_diagonal(M, q)
-        M[0, 0] = p
-        out.append(
-            IMMParams(
-                transition=M,
-                sigma_cv_mps2=a,
-                sigma_ct_mps2=b,
-                sigma_omega_radps2=w,
-                mu0=tuple(np.full(m, 1.0 / m)),
-                models=models,
-            )
+    """``IMMParams.with_turns`` for each combination: CV and the CT EKF, plus the fixed-rate
+    pairs of each entry of ``turns``; ``stays`` are (CV, CT) probabilities of staying."""
+    return [
+        IMMParams.with_turns(
+            tuple(rates),
+            stay_cv=p,
+            stay_ct=q,
+            sigma_cv_mps2=a,
+            sigma_ct_mps2=b,
+            sigma_omega_radps2=w,
         )
-    return out
+        for rates, a, b, w, (p, q) in itertools.product(turns, cv, ct, omegas, stays)
+    ]
 
 
 def kf1d_grid() -> list[float]:

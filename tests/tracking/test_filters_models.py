@@ -185,6 +185,21 @@ def test_fixed_rate_models_are_named_by_their_rate_in_degrees_per_second() -> No
     assert p.models == ("cv", "ct@+12", "ct@-12")
 
 
+def test_with_turns_builds_cv_the_ct_ekf_and_a_pair_per_rate() -> None:
+    two = IMMParams.with_turns((), stay_cv=0.95, stay_ct=0.9)
+    assert two.models == ("cv", "ct") and two.mu0 == (0.5, 0.5)
+    assert np.allclose(two.transition, IMMParams().transition, rtol=0, atol=1e-15)
+    p = IMMParams.with_turns((6, 12), stay_cv=0.9, stay_ct=0.8, sigma_ct_mps2=0.3)
+    assert p.models == ("cv", "ct", "ct@+6", "ct@-6", "ct@+12", "ct@-12")
+    assert p.sigma_ct_mps2 == 0.3 and p.mu0 == pytest.approx((1 / 6,) * 6)
+    M = p.transition
+    assert np.allclose(M.sum(axis=1), 1.0) and M[0, 0] == 0.9 and M[3, 3] == 0.8
+    assert M[0, 1] == pytest.approx(0.1 / 5) and M[2, 0] == pytest.approx(0.2 / 5)
+    for bad in ((0,), (-5,), (181,), (float("nan"),)):
+        with pytest.raises(ValueError):
+            IMMParams.with_turns(bad)
+
+
 def test_params_single_model() -> None:
     p = IMMParams.single("ct", sigma_ct_mps2=0.4)
     assert p.models == ("ct",) and p.mu0 == (1.0,) and p.transition.shape == (1, 1)

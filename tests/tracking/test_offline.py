@@ -109,3 +109,22 @@ def test_unknown_options_and_missing_files_are_clear_errors(tmp_path: Path) -> N
     assert res.exit_code == 2 and "unknown motion model 'warp'" in res.output
     res = runner.invoke(app, ["track", "nowhere-site", str(f), "--out", str(tmp_path / "o")])
     assert res.exit_code != 0
+
+
+def test_the_imm_takes_fixed_rate_turn_pairs_from_the_command_line(
+    trace: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "imm.jsonl"
+    args = ["track", "uab-campus", str(trace), "--out", str(out), "--motion", "imm"]
+    res = runner.invoke(app, [*args, "--turn-rate", "6", "--turn-rate", "12"])
+    assert res.exit_code == 0, res.output
+    estimates = [orjson.loads(line) for line in out.read_bytes().splitlines()]
+    # six models, reported by family: CV, and CT (the EKF and the four fixed-rate ones)
+    assert estimates and all(set(e["model_probs"]) == {"cv", "ct"} for e in estimates)
+    assert all(abs(sum(e["model_probs"].values()) - 1.0) < 1e-9 for e in estimates)
+    assert estimates[0]["model_probs"]["ct"] == pytest.approx(5 / 6)  # uniform over six
+    assert score_tracks(trace, out)["mean_error_m"] < 3.0
+    bad = runner.invoke(app, [*args, "--turn-rate", "-3"])
+    assert bad.exit_code == 2 and "turn rates must be in (0, 180]" in bad.output
+    without_imm = runner.invoke(app, [*args[:5], "--turn-rate", "6"])
+    assert without_imm.exit_code == 2 and "--turn-rate needs --motion imm" in without_imm.output

@@ -388,6 +388,32 @@ class IMMParams:
                 raise ValueError(f"{name} must be positive and finite, got {v!r}")
 
     @classmethod
+    def with_turns(
+        cls,
+        turns_degps: tuple[float, ...] | list[float] = (),
+        stay_cv: float = 0.95,
+        stay_ct: float = 0.90,
+        **noises: float,
+    ) -> IMMParams:
+        """CV, the CT EKF and a fixed-rate pair (``ct@+r``, ``ct@-r``) for each rate ``r``.
+
+        CV stays CV with probability ``stay_cv`` and each CT model stays with ``stay_ct``;
+        what leaves is spread evenly over the other models, and the initial mode
+        probabilities are uniform. No rates gives the two-model IMM with the transition
+        ``[[stay_cv, 1 - stay_cv], [1 - stay_ct, stay_ct]]``.
+        """
+        rates = [float(r) for r in turns_degps]
+        if any(not (math.isfinite(r) and 0.0 < r <= MAX_FIXED_TURN_DEGPS) for r in rates):
+            raise ValueError("turn rates must be in (0, 180] deg/s (each gives a +/- pair)")
+        models = ("cv", "ct", *(f"ct@{sign}{r:g}" for r in rates for sign in "+-"))
+        m = len(models)
+        M = np.full((m, m), (1.0 - stay_ct) / (m - 1))
+        M[0, :] = (1.0 - stay_cv) / (m - 1)
+        np.fill_diagonal(M, stay_ct)
+        M[0, 0] = stay_cv
+        return cls(transition=M, mu0=tuple(np.full(m, 1.0 / m)), models=models, **noises)
+
+    @classmethod
     def single(cls, model: str, **noises: float) -> IMMParams:
         """Parameters of one plain filter: ``"cv"`` (KF-CV) or ``"ct"`` (EKF-CT)."""
         return cls(transition=np.array([[1.0]]), mu0=(1.0,), models=(model,), **noises)
