@@ -36,13 +36,12 @@ from services.parking.occupancy import ChangeCause, SpotChange
 from services.parking.occupancy import SpotState as Book
 from services.parking.zones import ZoneCounter
 from shared.contracts import SpotState, ZoneState
-from shared.site import Site, load_site
+from shared.site import Site
 
 ROOT = Path(__file__).resolve().parents[2]
 SHARED = ROOT.parent / "shared"
 SDM = SHARED / "schemas" / "smart-data-models"
 XSD = SHARED / "schemas" / "datex2" / "DATEXIISchema_2_2_3.xsd"
-CAMPUS = ROOT / "deploy" / "sites" / "uab-campus.geojson"
 NS = {"d": sd.DATEX_NAMESPACE}
 XSI_TYPE = "{http://www.w3.org/2001/XMLSchema-instance}type"
 TYPES = ("ParkingSpot", "ParkingGroup", "OffStreetParking")
@@ -150,11 +149,6 @@ def errors(kind: str, entity: dict[str, Any]) -> list[str]:
 
 
 # ----------------------------------------------------------------------- scenarios
-
-
-@pytest.fixture(scope="module")
-def site() -> Site:
-    return load_site(CAMPUS)
 
 
 @dataclass(frozen=True)

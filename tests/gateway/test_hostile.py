@@ -33,15 +33,10 @@ from services.bench.hostile import (
 from services.bus import MemoryBus, MemoryNetwork
 from shared.contracts import Reject, decode
 from shared.keys import SiteKeys
-from shared.site import Site, load_site
+from shared.site import Site
 
 ROOT = Path(__file__).resolve().parents[2]
 NOW = 1_765_533_600_000
-
-
-@pytest.fixture(scope="module")
-def site() -> Site:
-    return load_site(ROOT / "deploy" / "sites" / "uab-campus.geojson")
 
 
 def _check(v: FieldValidator, kind: str, source: str, payload: bytes) -> object:

@@ -3,24 +3,16 @@
 from __future__ import annotations
 
 import asyncio
-from pathlib import Path
 
 import orjson
-import pytest
 
 from gateway.service import GatewayService
 from services.bus import MemoryBus, MemoryNetwork
 from shared.contracts import Reject, RssiReport, decode
 from shared.keys import SiteKeys, parse_meas, shard_of
-from shared.site import Site, load_site
+from shared.site import Site
 
-ROOT = Path(__file__).resolve().parents[2]
 NOW = 1_765_533_600_000
-
-
-@pytest.fixture(scope="module")
-def site() -> Site:
-    return load_site(ROOT / "deploy" / "sites" / "uab-campus.geojson")
 
 
 def _rssi(station: str, vehicle: str, seq: int, sensor: str = "S01") -> bytes:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import orjson
 import pytest
 from hypothesis import given, settings
@@ -18,15 +16,9 @@ from gateway.validation import (
     SeqGuard,
 )
 from shared.contracts import OccupancyReport
-from shared.site import Site, load_site
+from shared.site import Site
 
-ROOT = Path(__file__).resolve().parents[2]
 NOW = 1_765_533_600_000
-
-
-@pytest.fixture(scope="module")
-def site() -> Site:
-    return load_site(ROOT / "deploy" / "sites" / "uab-campus.geojson")
 
 
 def rssi(seq: int = 1, ts: int = NOW, **over: object) -> bytes:

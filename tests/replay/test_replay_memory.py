@@ -21,16 +21,11 @@ from services.replay.replayer import ReplayProgress, plan_replay, replay
 from services.simulator.trace import TraceError, read_trace
 from shared.contracts import GroundTruth, OccupancyReport, RssiReport, decode
 from shared.keys import SiteKeys, parse_rssi_report
-from shared.site import Site, load_site
+from shared.site import Site
 
 ROOT = Path(__file__).resolve().parents[2]
 SITE_PATH = ROOT / "deploy" / "sites" / "uab-campus.geojson"
 KEYS = SiteKeys("uab-campus")
-
-
-@pytest.fixture(scope="module")
-def site() -> Site:
-    return load_site(SITE_PATH)
 
 
 @pytest.fixture(scope="module")

@@ -20,15 +20,9 @@ from services.tracking.snapshot import snapshot_path
 from services.tracking.tracker import TrackerConfig
 from shared.contracts import TrackEstimate, decode, encode
 from shared.keys import SiteKeys
-from shared.site import Site, load_site
+from shared.site import Site
 
-ROOT = Path(__file__).resolve().parents[2]
 CFG = TrackerConfig(self_calibrate=False)
-
-
-@pytest.fixture(scope="module")
-def site() -> Site:
-    return load_site(ROOT / "deploy" / "sites" / "uab-campus.geojson")
 
 
 @pytest.fixture(scope="module")

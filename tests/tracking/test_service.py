@@ -3,11 +3,9 @@
 from __future__ import annotations
 
 import asyncio
-from pathlib import Path
 
 import numpy as np
 import orjson
-import pytest
 
 from services.bench.accuracy import field_data
 from services.bus import MemoryBus, MemoryNetwork
@@ -15,14 +13,7 @@ from services.tracking.service import TrackingService
 from services.tracking.tracker import TrackerConfig
 from shared.contracts import TrackEstimate, decode, encode
 from shared.keys import SiteKeys, shard_of
-from shared.site import Site, load_site
-
-ROOT = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture(scope="module")
-def site() -> Site:
-    return load_site(ROOT / "deploy" / "sites" / "uab-campus.geojson")
+from shared.site import Site
 
 
 def test_tracks_its_shard_only_and_publishes_estimates(site: Site) -> None:

@@ -21,14 +21,7 @@ from services.tracking.snapshot import (
 )
 from services.tracking.tracker import Tracker, TrackerConfig
 from shared.contracts import RssiReport, TrackEstimate
-from shared.site import Site, load_site
-
-ROOT = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture(scope="module")
-def site() -> Site:
-    return load_site(ROOT / "deploy" / "sites" / "uab-campus.geojson")
+from shared.site import Site
 
 
 @pytest.fixture(scope="module")

@@ -2,22 +2,13 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from services.bench.accuracy import FieldData, field_data, track_field
 from services.tracking.tracker import Tracker, TrackerConfig
 from shared.contracts import RssiReading, RssiReport
-from shared.site import Site, load_site
-
-ROOT = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture(scope="module")
-def site() -> Site:
-    return load_site(ROOT / "deploy" / "sites" / "uab-campus.geojson")
+from shared.site import Site
 
 
 @pytest.fixture(scope="module")
