@@ -104,18 +104,26 @@ class JournalFollower:
         self._follow[gateway] = f
         return f
 
+    def _heard(self, gateway: str, epoch: int, n: int, out: Decision) -> _Follow | None:
+        """The follow of ``gateway``'s run ``epoch``, which has reached at least ``n`` (a
+        newer run starts a new follow); ``None`` for a run older than the one followed."""
+        f = self._follow.get(gateway)
+        if f is None or epoch > f.cursor.epoch:
+            f = self._start(gateway, epoch, out)
+        elif epoch < f.cursor.epoch:
+            return None
+        f.checked = True
+        f.cursor.head_seen = max(f.cursor.head_seen, n)
+        return f
+
     def on_entry(self, entry: OccupancyEntry, now_ms: int) -> Decision:
         """A live entry."""
         out = Decision()
-        f = self._follow.get(entry.gateway)
-        if f is None or entry.epoch > f.cursor.epoch:
-            f = self._start(entry.gateway, entry.epoch, out)
-        elif entry.epoch < f.cursor.epoch:
+        f = self._heard(entry.gateway, entry.epoch, entry.n, out)
+        if f is None:
             out.apply.append(entry)  # a late entry of an older run: the book sorts it out
             return out
-        f.checked = True
         c = f.cursor
-        c.head_seen = max(c.head_seen, entry.n)
         if entry.n <= c.applied:
             self.duplicates += 1
         elif entry.n == c.applied + 1:
@@ -133,14 +141,10 @@ class JournalFollower:
     def on_head(self, head: JournalHead, now_ms: int) -> Decision:
         """A gateway's heartbeat."""
         out = Decision()
-        f = self._follow.get(head.gateway)
-        if f is None or head.epoch > f.cursor.epoch:
-            f = self._start(head.gateway, head.epoch, out)
-        elif head.epoch < f.cursor.epoch:
+        f = self._heard(head.gateway, head.epoch, head.head, out)
+        if f is None:  # an older run
             return out
-        f.checked = True
         c = f.cursor
-        c.head_seen = max(c.head_seen, head.head)
         if c.head_seen > c.applied:
             if f.behind_since_ms is None:
                 f.behind_since_ms = now_ms
