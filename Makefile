@@ -3,7 +3,7 @@ PYTHON ?= python3.11
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
-CORE   := shared gateway services/bus services/parking services/tracking services/simulator services/sites services/runtime.py services/replay services/zenoh_config.py services/api
+CORE   := shared gateway services field bench
 
 # the web clients: npm libraries from web/package-lock.json, built into web/dist
 WEB_DEPS  := web/node_modules/.installed-stamp
@@ -42,8 +42,8 @@ browser:
 	  fi; }
 
 # the demo traces (uab-campus and a 2,000-spot grid), generated once, deterministically
-var/traces/.stamp: $(STAMP) services/replay/demo.py
-	$(PY) -m services.replay.demo
+var/traces/.stamp: $(STAMP) field/replay/demo.py
+	$(PY) -m field.replay.demo
 	@touch $@
 
 lint: setup

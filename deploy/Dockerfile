@@ -18,9 +18,10 @@ COPY pyproject.toml README.md ./
 COPY shared ./shared
 COPY gateway ./gateway
 COPY services ./services
+COPY field ./field
 COPY deploy ./deploy
 COPY --from=web /app/web/dist ./web/dist
-RUN pip install -e . && python -m services.replay.demo /app/var/traces
+RUN pip install -e . && python -m field.replay.demo /app/var/traces
 
 RUN useradd --system --uid 10001 parkwise && mkdir -p /app/var && chown -R parkwise /app/var
 USER parkwise

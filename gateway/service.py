@@ -35,7 +35,7 @@ import orjson
 
 from gateway.journal import Journal, entry_bytes, page_bytes
 from gateway.validation import FieldValidator, GatewayLimits, Refusal
-from services.bus import Bus, BusError, Query, QueryRefused
+from services.runtime.bus import Bus, BusError, Query, QueryRefused
 from shared.contracts import JournalHead, Reject, encode
 from shared.keys import KeySpaceError, SiteKeys, parse_occupancy_report, parse_rssi_report
 from shared.site import Site

@@ -6,7 +6,6 @@ import sys
 from pathlib import Path
 from typing import Annotated, Any
 
-import orjson
 import typer
 from rich.console import Console
 
@@ -15,11 +14,7 @@ from shared.site import Site, SiteError, load_site
 app = typer.Typer(
     help="Parkwise: smart-parking platform.", no_args_is_help=True, pretty_exceptions_enable=False
 )
-bench_app = typer.Typer(
-    help="Benchmarks: each prints a table and, last, one JSON line.", no_args_is_help=True
-)
 site_app = typer.Typer(help="Site files: generate and check.", no_args_is_help=True)
-app.add_typer(bench_app, name="bench")
 app.add_typer(site_app, name="site")
 
 err = Console(stderr=True)
@@ -27,7 +22,7 @@ err = Console(stderr=True)
 
 def resolve_site_path(site: str) -> Path:
     """A site file path, or the id of a site shipped in ``deploy/sites``."""
-    from services.sites import resolve_site_path as resolve
+    from services.runtime.sites import resolve_site_path as resolve
 
     try:
         return resolve(site)
@@ -41,12 +36,6 @@ def open_site(site: str) -> Site:
     except SiteError as exc:
         err.print(f"[red]invalid site:[/] {exc}")
         raise typer.Exit(2) from exc
-
-
-def emit_json_line(payload: dict[str, object]) -> None:
-    """The last line of every benchmark: one JSON object on stdout."""
-    sys.stdout.write(orjson.dumps(payload).decode() + "\n")
-    sys.stdout.flush()
 
 
 SiteArg = Annotated[str, typer.Argument(help="Site file or shipped site id (e.g. uab-campus)")]
@@ -63,7 +52,7 @@ def simulate(
     """Simulate vehicles on a site: RSSI reports in the wire format plus ground truth."""
     from rich.progress import Progress
 
-    from services.simulator.trace import simulate_to_trace
+    from field.simulator.trace import simulate_to_trace
 
     path = resolve_site_path(site)
     open_site(site)
@@ -138,128 +127,6 @@ def track(
     err.print(f"wrote {out}: " + ", ".join(f"{k} {v}" for k, v in summary.items()))
 
 
-@bench_app.command("speed")
-def bench_speed(
-    steps: Annotated[int, typer.Option(help="Timed steps per size for the batched engine")] = 20,
-) -> None:
-    """Microseconds per vehicle-step: filterpy reference vs the batched engine."""
-    from services.bench import speed
-
-    console = Console()
-    result = speed.run(steps=steps, console=console)
-    emit_json_line(
-        {
-            "bench": "speed",
-            "us_per_step_10000": result["us_per_step_10000"],
-            "ratio_vs_filterpy_10000": result["ratio_vs_filterpy_10000"],
-            "max_abs_dx_m": result["max_abs_dx_m"],
-        }
-    )
-
-
-@bench_app.command("accuracy")
-def bench_accuracy(
-    runs: Annotated[int, typer.Option(help="Monte Carlo runs per scored configuration")] = 200,
-    out: Annotated[Path, typer.Option(help="Results folder (Markdown and PNG)")] = Path("results"),
-    seed: Annotated[int, typer.Option()] = 2026,
-) -> None:
-    """Monte Carlo accuracy tables of the tracking pipelines."""
-    from services.bench import accuracy
-
-    result = accuracy.run(runs=runs, out=out, seed=seed, console=Console())
-    emit_json_line(result)
-
-
-@bench_app.command("gateway")
-def bench_gateway(
-    reports: Annotated[int, typer.Option(min=100, help="Reports per round")] = 20_000,
-    rounds: Annotated[int, typer.Option(min=1, help="Alternating rounds of each relay")] = 3,
-) -> None:
-    """Accepted reports per second through the gateway against a bare Zenoh relay."""
-    from services.bench import gateway
-
-    emit_json_line(gateway.run(reports=reports, rounds=rounds, console=Console()))
-
-
-@bench_app.command("faults")
-def bench_faults(
-    only: Annotated[
-        list[str] | None, typer.Option("--only", help="Run only this scenario (repeatable)")
-    ] = None,
-    work: Annotated[
-        Path | None, typer.Option(help="Where the logs go (a temporary directory by default)")
-    ] = None,
-) -> None:
-    """Fault injection: kill -9 of parking and tracking, PostgreSQL and router restarts."""
-    import tempfile
-
-    from services.bench import faults
-
-    console = Console()
-    with tempfile.TemporaryDirectory(prefix="parkwise-faults-") as tmp:
-        figures = faults.run(work or Path(tmp), console, only)
-    emit_json_line(figures)
-    ok = figures["occupancy_lost"] == 0 and figures["max_recovery_s"] is not None
-    raise typer.Exit(0 if ok else 1)
-
-
-@bench_app.command("api")
-def bench_api(
-    duration: Annotated[float, typer.Option(min=1.0, help="Seconds of each load phase")] = 10.0,
-    concurrency: Annotated[int, typer.Option(min=1, help="HTTP clients")] = 16,
-    vehicles: Annotated[int, typer.Option(min=1, help="Live vehicles")] = 200,
-    ws_clients: Annotated[int, typer.Option(min=1, help="WebSocket clients")] = 1000,
-    ws_rate: Annotated[float, typer.Option(min=0.1, help="Probe estimates a second")] = 10.0,
-) -> None:
-    """API latency under load from a second process, and WebSocket fan-out."""
-    from services.bench.api import run as run_api
-
-    emit_json_line(run_api(duration, concurrency, vehicles, ws_clients, ws_rate, console=err))
-
-
-@bench_app.command("e2e")
-def bench_e2e(
-    vehicles: Annotated[
-        int, typer.Option(min=1, help="Simulated vehicles, 1 report/s each")
-    ] = 5000,
-    duration: Annotated[float, typer.Option(min=3.0, help="Seconds of traffic")] = 30.0,
-    shards: Annotated[int, typer.Option(min=1, help="Tracking shards")] = 2,
-    self_calibrate: Annotated[
-        bool,
-        typer.Option("--self-calibrate/--no-self-calibrate", help="Tracking refits the channel"),
-    ] = True,
-    stages: Annotated[
-        bool, typer.Option("--stages", help="Also time the gateway and tracking outputs")
-    ] = False,
-) -> None:
-    """The whole platform: report publish to position on a WebSocket, and messages lost."""
-    from services.bench.e2e import run as run_e2e
-
-    emit_json_line(
-        run_e2e(
-            vehicles,
-            duration,
-            shards=shards,
-            console=err,
-            self_calibrate=self_calibrate,
-            stages=stages,
-        )
-    )
-
-
-@bench_app.command("guidance")
-def bench_guidance(
-    spots: Annotated[int, typer.Option(min=100)] = 50_000,
-    queries: Annotated[int, typer.Option(min=100)] = 20_000,
-    seed: Annotated[int, typer.Option()] = 2026,
-) -> None:
-    """Guidance query latency on a generated city."""
-    from services.bench import guidance
-
-    result = guidance.run(spots=spots, queries=queries, seed=seed, console=Console())
-    emit_json_line(result)
-
-
 @site_app.command("grid")
 def site_grid(
     spots: Annotated[int, typer.Option(min=10, help="Target number of spots")],
@@ -267,7 +134,7 @@ def site_grid(
     seed: Annotated[int, typer.Option()] = 0,
 ) -> None:
     """Generate a city-grid site with about SPOTS parking spots."""
-    from services.sites.grid import generate_grid_for_spots, write_site
+    from field.grid import generate_grid_for_spots, write_site
 
     doc = generate_grid_for_spots(spots, seed)
     write_site(doc, out)
@@ -314,7 +181,7 @@ ConnectOpt = Annotated[
 
 
 def _bus_settings(connect: list[str] | None) -> Any:
-    from services.bus import BusSettings
+    from services.runtime.bus import BusSettings
 
     return BusSettings(connect=connect) if connect else BusSettings()
 
@@ -326,7 +193,7 @@ def router(
     ] = None,
 ) -> None:
     """A Zenoh router for the services on this machine (a Python session in router mode)."""
-    from services.bus.router import main as router_main
+    from services.runtime.bus.router import main as router_main
 
     args: list[str] = []
     for endpoint in listen or ["tcp/127.0.0.1:7447"]:
@@ -350,7 +217,7 @@ def gateway(
 ) -> None:
     """The gateway: validates field reports, routes them on, publishes refusals."""
     from gateway.service import GatewayService
-    from services.runtime import configure_logging, serve
+    from services.runtime.service import configure_logging, serve
 
     s = open_site(site)
     configure_logging("gateway")
@@ -407,7 +274,7 @@ def tracking(
     connect: ConnectOpt = None,
 ) -> None:
     """A tracking instance: one IMM / road tracker per vehicle of the shards it owns."""
-    from services.runtime import configure_logging, serve
+    from services.runtime.service import configure_logging, serve
     from services.tracking.service import TrackingService
     from services.tracking.tracker import TrackerConfig
 
@@ -443,7 +310,7 @@ def parking(
     """The parking service: occupancy, zone counts, panels and guidance, persisted."""
     from services.parking.service import ParkingService
     from services.parking.store import make_engine, migrate
-    from services.runtime import configure_logging, serve
+    from services.runtime.service import configure_logging, serve
 
     s = open_site(site)
     configure_logging("parking")
@@ -492,8 +359,8 @@ def feed(
     connect: ConnectOpt = None,
 ) -> None:
     """Simulated base stations and spot sensors, publishing on the bus in real time."""
-    from services.runtime import configure_logging, serve
-    from services.simulator.feed import feed as run_feed
+    from field.feed import feed as run_feed
+    from services.runtime.service import configure_logging, serve
 
     s = open_site(site)
     configure_logging("feed")
@@ -551,7 +418,7 @@ def api(
 
     from services.api.app import create_app
     from services.api.settings import ApiSettings
-    from services.runtime import configure_logging
+    from services.runtime.service import configure_logging
 
     overrides = {k: v for k, v in {"site": site, "host": host, "port": port}.items() if v}
     try:
@@ -563,7 +430,7 @@ def api(
     bus_settings = _bus_settings(connect)
 
     async def open_bus() -> Any:
-        from services.bus.zenoh_bus import ZenohBus
+        from services.runtime.bus.zenoh_bus import ZenohBus
 
         return await ZenohBus.open(bus_settings)
 
@@ -601,7 +468,7 @@ def health(
     from shared.keys import SiteKeys
 
     async def check() -> bool:
-        from services.bus.zenoh_bus import ZenohBus
+        from services.runtime.bus.zenoh_bus import ZenohBus
 
         async with await ZenohBus.open(_bus_settings(connect)) as bus:
             watch = bus.watch_liveliness(SiteKeys(site).alive_watch(service))
@@ -641,11 +508,14 @@ def pairing_code(
 
 
 def _register_plugins() -> None:
-    from services.bench.hostile import register as register_hostile_bench
-    from services.replay.commands import register as register_replay
+    from field.replay.commands import register as register_replay
 
-    register_hostile_bench(bench_app)
     register_replay(app)
+    try:
+        from bench.cli import bench_app
+    except ImportError:  # an installation without the benchmarks
+        return
+    app.add_typer(bench_app, name="bench")
 
 
 _register_plugins()

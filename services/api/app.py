@@ -38,8 +38,8 @@ from services.api.hub import Hub
 from services.api.live import LiveState
 from services.api.metrics import ApiMetrics
 from services.api.settings import ApiSettings
-from services.bus import Bus
-from services.sites import resolve_site_path
+from services.runtime.bus import Bus
+from services.runtime.sites import resolve_site_path
 from shared.keys import SiteKeys
 from shared.site import Site, load_site
 
@@ -276,11 +276,11 @@ async def _open_own_bus(factory: Callable[[], Awaitable[Bus]] | None) -> Bus | N
     uvicorn's signal handlers only flag the server, which waits for this startup to end;
     so while waiting, SIGINT/SIGTERM also end the wait (uvicorn's handler still runs).
     """
-    from services.runtime import open_bus
+    from services.runtime.service import open_bus
 
     if factory is None:
-        from services.bus import BusSettings
-        from services.bus.zenoh_bus import ZenohBus
+        from services.runtime.bus import BusSettings
+        from services.runtime.bus.zenoh_bus import ZenohBus
 
         bus_settings = BusSettings()
 

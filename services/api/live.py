@@ -29,7 +29,7 @@ import orjson
 
 from services.api.hub import Hub
 from services.api.metrics import ApiMetrics
-from services.bus import Bus, LivelinessEvent, Sample, Subscription
+from services.runtime.bus import Bus, LivelinessEvent, Sample, Subscription
 from shared.keys import SiteKeys
 
 __all__ = ["LiveState", "VehicleEntry"]

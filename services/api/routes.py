@@ -31,8 +31,8 @@ from services.api.models import (
     VehicleOut,
     ZoneOut,
 )
-from services.bus import QueryTimeout
-from services.bus.base import BusError
+from services.runtime.bus import QueryTimeout
+from services.runtime.bus.base import BusError
 from shared.contracts import confidence_radius_m
 from shared.keys import KeySpaceError, selector
 

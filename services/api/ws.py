@@ -36,7 +36,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from services.api.auth import Authority, Principal
 from services.api.hub import Client, Hub, topic_allowed
 from services.api.live import LiveState
-from services.bus.base import BusError
+from services.runtime.bus.base import BusError
 from shared.keys import KeySpaceError, check_chunk
 
 __all__ = ["close_all", "heartbeat", "router", "snapshot"]

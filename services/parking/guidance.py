@@ -78,7 +78,7 @@ from scipy.spatial import cKDTree
 
 from services.parking.occupancy import SpotChange, SpotState
 from services.parking.zones import ZoneCounter, ZoneStatus
-from services.tracking.localization.projection import RoadNetwork
+from shared.roads import RoadNetwork
 
 if TYPE_CHECKING:
     from shared.contracts import TrackEstimate

@@ -48,7 +48,6 @@ import orjson
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session
 
-from services.bus import Bus, BusError, Query, QueryRefused, Sample
 from services.parking.guidance import GuidanceEngine, PanelBoard
 from services.parking.journal import Cursor, Decision, JournalFollower
 from services.parking.occupancy import OccupancyBook, SpotChange
@@ -72,6 +71,7 @@ from services.parking.store import (
 )
 from services.parking.writer import DbWriter
 from services.parking.zones import ZoneCounter
+from services.runtime.bus import Bus, BusError, Query, QueryRefused, Sample
 from shared.contracts import (
     ContractError,
     GuidanceAnswer,

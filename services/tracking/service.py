@@ -42,7 +42,7 @@ from typing import Any, Literal
 
 import orjson
 
-from services.bus import Bus, LivelinessEvent, Query, Sample, Subscription, Token
+from services.runtime.bus import Bus, LivelinessEvent, Query, Sample, Subscription, Token
 from services.tracking.ownership import Candidate, Claim
 from services.tracking.snapshot import (
     SnapshotError,

@@ -42,7 +42,6 @@ from services.tracking.lifecycle import Lifecycle, LifecycleParams, Status, Trac
 from services.tracking.localization import (
     ChannelFit,
     OnlineChannelCalibrator,
-    RoadNetwork,
     ml_fix,
     range_multilateration,
     road_ml_fix,
@@ -52,6 +51,7 @@ from services.tracking.localization import (
 from services.tracking.localization.sparse import Readings
 from services.tracking.snapshot import SnapshotError, pack, unpack
 from shared.contracts import RssiReport, TrackEstimate
+from shared.roads import RoadNetwork
 from shared.site import Channel, Site
 
 __all__ = [

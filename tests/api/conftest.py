@@ -19,9 +19,9 @@ from gateway.service import GatewayService
 from services.api.app import create_app
 from services.api.auth import Authority
 from services.api.settings import ApiSettings
-from services.bus import MemoryBus, MemoryNetwork
 from services.parking.service import ParkingService
 from services.parking.store import make_engine, migrate
+from services.runtime.bus import MemoryBus, MemoryNetwork
 from shared.keys import SiteKeys
 from shared.site import load_site
 

@@ -26,9 +26,9 @@ from sqlalchemy.engine import make_url
 from typer._click.exceptions import UsageError  # the click that typer parses with
 
 from services.api.settings import ApiSettings
-from services.bus import BusSettings
 from services.cli import app
 from services.launcher import platform_services
+from services.runtime.bus import BusSettings
 
 ROOT = Path(__file__).resolve().parents[2]
 SCHEMA = ROOT.parent / "shared" / "schemas" / "compose-spec.json"
@@ -114,9 +114,9 @@ def test_each_service_runs_a_real_command_with_valid_settings(
     svc = OURS[name]
     args = _local([str(a) for a in svc["command"]])
     if args[0] == "replay":
-        pytest.importorskip("services.replay")
+        pytest.importorskip("field.replay")
         if not Path(args[1]).exists():
-            from services.replay.demo import ensure_demo_traces
+            from field.replay.demo import ensure_demo_traces
 
             ensure_demo_traces(Path(args[1]).parent)
     ctx = _parse(args)

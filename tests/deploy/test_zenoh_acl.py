@@ -33,15 +33,15 @@ import pytest
 import zenoh
 from pydantic import SecretStr
 
-from services.bus import BusSettings
-from services.bus.zenoh_bus import ZenohBus
+from field.replay.demo import write_demo_trace
+from field.simulator.trace import read_trace
 from services.parking.service import STATE_TOPICS
-from services.replay.demo import write_demo_trace
-from services.simulator.trace import read_trace
-from services.zenoh_config import RouterConfigError, load_router_config
+from services.runtime.bus import BusSettings
+from services.runtime.bus.router_config import RouterConfigError, load_router_config
+from services.runtime.bus.zenoh_bus import ZenohBus
 from shared.contracts import TrackEstimate, ZoneState, decode
 from shared.keys import SiteKeys
-from tests.replay.procs import Proc, free_port
+from tests.field.procs import Proc, free_port
 
 REPO = Path(__file__).resolve().parents[2]
 CONFIG = REPO / "deploy" / "zenoh" / "router.json5"
@@ -75,7 +75,14 @@ def router(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     endpoint = f"tcp/127.0.0.1:{port}"
     proc = Proc(
         "acl-router",
-        ["services.zenoh_config", "--config", str(CONFIG), "--listen", endpoint, *USERS_ARGS],
+        [
+            "services.runtime.bus.router_config",
+            "--config",
+            str(CONFIG),
+            "--listen",
+            endpoint,
+            *USERS_ARGS,
+        ],
         tmp_path_factory.mktemp("acl-logs"),
     )
     try:
@@ -500,7 +507,7 @@ def test_the_platform_runs_under_the_acl(router: str, tmp_path: Path) -> None:
                 assert await asyncio.to_thread(check.wait) == 0, (check.name, check.tail())
             replayer = Proc(
                 "replay",
-                ["services.replay", "replay", str(trace), "--speed", "10", *connect],
+                ["field.replay", "replay", str(trace), "--speed", "10", *connect],
                 tmp_path,
                 as_user("station"),
             )

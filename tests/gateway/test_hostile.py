@@ -1,6 +1,6 @@
 """Hostile input: every bad field message refused with its reason, no valid one lost.
 
-The fast tests run the corpus and generated messages of ``services.bench.hostile``
+The fast tests run the corpus and generated messages of ``bench.hostile``
 through an in-process ``FieldValidator``; the storm test runs the full 10,000 through a
 real router and gateway process over Zenoh (about 25 s on the 2-core build machine).
 """
@@ -18,10 +18,8 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from gateway.service import GatewayService
-from gateway.validation import FieldValidator, Reason, Refusal
-from services.bench import hostile
-from services.bench.hostile import (
+from bench import hostile
+from bench.hostile import (
     Accepted,
     Hostile,
     ValidTraffic,
@@ -30,7 +28,9 @@ from services.bench.hostile import (
     derive,
     generate,
 )
-from services.bus import MemoryBus, MemoryNetwork
+from gateway.service import GatewayService
+from gateway.validation import FieldValidator, Reason, Refusal
+from services.runtime.bus import MemoryBus, MemoryNetwork
 from shared.contracts import Reject, decode
 from shared.keys import SiteKeys
 from shared.site import Site
@@ -120,7 +120,7 @@ def test_the_fast_path_accepts_exactly_what_the_full_path_accepts(site: Site) ->
 
 _FINGERPRINT = """
 import hashlib, sys
-from services.bench.hostile import generate
+from bench.hostile import generate
 n, seed, now = map(int, sys.argv[1:])
 gen = generate(n, seed, now, [f"S{i:02d}" for i in range(1, 21)])
 h = hashlib.sha256()
@@ -137,7 +137,12 @@ def test_the_same_seed_gives_the_same_messages_whatever_the_caller_imported() ->
         [sys.executable, "-c", _FINGERPRINT, *args], capture_output=True, check=True, cwd=ROOT
     )
     with_cli = subprocess.run(
-        [sys.executable, "-c", "import services.cli, services.bus.router\n" + _FINGERPRINT, *args],
+        [
+            sys.executable,
+            "-c",
+            "import services.cli, services.runtime.bus.router\n" + _FINGERPRINT,
+            *args,
+        ],
         capture_output=True,
         check=True,
         cwd=ROOT,

@@ -7,7 +7,7 @@ import asyncio
 import orjson
 
 from gateway.service import GatewayService
-from services.bus import MemoryBus, MemoryNetwork
+from services.runtime.bus import MemoryBus, MemoryNetwork
 from shared.contracts import Reject, RssiReport, decode
 from shared.keys import SiteKeys, parse_meas, shard_of
 from shared.site import Site

@@ -23,11 +23,11 @@ import orjson
 import pytest
 from websockets.asyncio.client import connect
 
+from bench.accuracy import field_data
 from services.api.auth import Authority
 from services.api.settings import ApiSettings
-from services.bench.accuracy import field_data
-from services.bus import BusSettings
-from services.bus.zenoh_bus import ZenohBus
+from services.runtime.bus import BusSettings
+from services.runtime.bus.zenoh_bus import ZenohBus
 from shared.contracts import encode
 from tests.integration.test_platform import KEYS, ROOT, SITE, _free_port, platform  # noqa: F401
 

@@ -1,6 +1,6 @@
 """Occupancy under faults, with real processes, Zenoh and a PostgreSQL server of its own.
 
-Each scenario of ``services.bench.faults_occupancy`` runs a router, the gateway and the
+Each scenario of ``bench.faults_occupancy`` runs a router, the gateway and the
 parking service as processes on a 2,000-spot grid, feeds occupancy changes, injects its
 fault mid-stream and compares the database with everything the gateway accepted.
 """
@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 from rich.console import Console
 
-from services.bench import faults_occupancy
-from services.bench.faults import ScenarioResult
+from bench import faults_occupancy
+from bench.faults import ScenarioResult
 
 
 def _check(result: ScenarioResult) -> None:

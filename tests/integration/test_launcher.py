@@ -126,8 +126,8 @@ def _listening(endpoint: str) -> bool:
 def _gateway_alive(endpoint: str, timeout_s: float = 10.0) -> bool:
     import asyncio
 
-    from services.bus import BusSettings
-    from services.bus.zenoh_bus import ZenohBus
+    from services.runtime.bus import BusSettings
+    from services.runtime.bus.zenoh_bus import ZenohBus
     from shared.keys import SiteKeys
 
     async def check() -> bool:

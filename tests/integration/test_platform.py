@@ -23,9 +23,9 @@ import numpy as np
 import orjson
 import pytest
 
-from services.bench.accuracy import field_data
-from services.bus import BusSettings
-from services.bus.zenoh_bus import ZenohBus
+from bench.accuracy import field_data
+from services.runtime.bus import BusSettings
+from services.runtime.bus.zenoh_bus import ZenohBus
 from shared.contracts import Reject, TrackEstimate, decode, encode
 from shared.keys import SiteKeys
 from shared.site import load_site

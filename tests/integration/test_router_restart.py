@@ -1,7 +1,7 @@
 """The router killed (SIGKILL) and restarted on its port, under traffic, real processes.
 
 Router, gateway, tracking, parking and the API (a real uvicorn server) each run as their
-own process (``services.bench.faults_router.RouterRestartPlatform``); the test process is
+own process (``bench.faults_router.RouterRestartPlatform``); the test process is
 the field (RSSI reports of a vehicle, a spot sensor toggling) on Zenoh and an operator on
 the API's WebSocket subscribed to ``all``. After the restart every service must be back
 within 5 s of the router listening again, the WebSocket must never have closed, and
@@ -16,13 +16,13 @@ from pathlib import Path
 import httpx
 from rich.console import Console
 
-from services.bench.faults_router import (
+from bench.faults_router import (
     RECONNECT_TARGET_S,
     SERVICES,
     RouterRestartPlatform,
     run_router_restart,
 )
-from services.sites import resolve_site_path
+from services.runtime.sites import resolve_site_path
 from shared.site import load_site
 
 SITE = load_site(resolve_site_path("uab-campus"))

@@ -2,7 +2,7 @@
 
 A router, an owner and a hot standby of one shard run as their own processes; this
 process feeds RSSI reports on the shard's measurement key and receives the estimates
-(``services.bench.faults_tracking``, the same scenario as ``bench faults``). Then the
+(``bench.faults_tracking``, the same scenario as ``bench faults``). Then the
 instance that took over is killed as well, and a third one, started alone, resumes from
 the state directory.
 """
@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from rich.console import Console
 
-from services.bench.faults_tracking import tracking_kill
+from bench.faults_tracking import tracking_kill
 
 
 @pytest.mark.timeout(120)

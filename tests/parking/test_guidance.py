@@ -13,7 +13,8 @@ from hypothesis import given, note, settings
 from hypothesis import strategies as st
 from rich.console import Console
 
-from services.bench import guidance as bench
+from bench import guidance as bench
+from field.grid import generate_grid_for_spots
 from services.parking.guidance import (
     Guidance,
     GuidanceConfig,
@@ -26,7 +27,6 @@ from services.parking.guidance import (
 )
 from services.parking.occupancy import OccupancyBook, SpotSpec, SpotState
 from services.parking.zones import ZoneCounter
-from services.sites.grid import generate_grid_for_spots
 from shared.contracts import OccupancyReport, TrackEstimate
 from shared.site import Site, load_site, parse_site
 

@@ -18,10 +18,10 @@ from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session
 
 from gateway.service import GatewayService
-from services.bus import MemoryBus, MemoryNetwork
 from services.parking.models import OccupancyEventRow, SpotRow
 from services.parking.occupancy import OccupancyBook
 from services.parking.service import ParkingService
+from services.runtime.bus import MemoryBus, MemoryNetwork
 from shared.contracts import OccupancyReport, decode
 from shared.keys import SiteKeys
 from shared.site import load_site

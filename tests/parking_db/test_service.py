@@ -12,9 +12,9 @@ from sqlalchemy import Engine, func, select
 from sqlalchemy.orm import Session
 
 from gateway.journal import Journal, entry_bytes
-from services.bus import MemoryBus, MemoryNetwork
 from services.parking.models import OccupancyEventRow
 from services.parking.service import ParkingService
+from services.runtime.bus import MemoryBus, MemoryNetwork
 from shared.contracts import GuidanceAnswer, PanelState, SpotState, ZoneState, decode
 from shared.keys import SiteKeys, selector
 from shared.site import load_site

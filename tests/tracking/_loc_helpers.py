@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from services.tracking.localization.projection import RoadNetwork
+from shared.roads import RoadNetwork
 from shared.site import Site, load_site
 
 FloatArray = npt.NDArray[np.float64]

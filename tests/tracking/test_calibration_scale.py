@@ -9,15 +9,15 @@ import pytest
 from scipy import optimize, special
 from scipy.spatial import cKDTree
 
-from services.sites.grid import generate_grid_for_spots, write_site
+from field.grid import generate_grid_for_spots, write_site
 from services.tracking.localization import road_ml_fix
 from services.tracking.localization.calibration import (
     ChannelFit,
     OnlineChannelCalibrator,
     fit_channel,
 )
-from services.tracking.localization.projection import RoadNetwork
 from services.tracking.localization.sparse import Readings
+from shared.roads import RoadNetwork
 from shared.site import Site, load_site
 from tests.tracking._loc_helpers import (
     H_M,
@@ -283,7 +283,7 @@ def test_tracker_refits_less_often_once_converged() -> None:
     """Refits at 50, 100 and 150 stored reports (converged there), at 300 (150 more), then
     not before 4 x 300 more; meanwhile the parallel tracker follows a quarter of the
     vehicles."""
-    from services.bench.accuracy import field_data
+    from bench.accuracy import field_data
     from services.tracking.tracker import Tracker, TrackerConfig
 
     site = campus()

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from services.bench import speed
+from bench import speed
 
 
 def test_speed_bench_smoke() -> None:

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.bench.speed import TurningScenario, make_turning_scenario
+from bench.speed import TurningScenario, make_turning_scenario
 from services.tracking.filters import BatchedIMM, IMMBank, IMMParams
 from services.tracking.filters.reference import ReferenceBank
 

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from services.tracking.localization.projection import RoadNetwork, project_on_line
+from shared.roads import RoadNetwork, project_on_line
 from tests.tracking._loc_helpers import campus, campus_network
 
 coord = st.floats(-100.0, 100.0, allow_nan=False, allow_infinity=False)

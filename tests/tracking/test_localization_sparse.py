@@ -8,8 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from services.tracking.localization import ml_fix, road_ml_fix, strongest_k, wapm_fix
-from services.tracking.localization.projection import RoadNetwork
 from services.tracking.localization.sparse import Readings
+from shared.roads import RoadNetwork
 
 
 def _batch(seed: int, n: int = 40, sensors: int = 60) -> tuple[np.ndarray, np.ndarray]:

@@ -12,8 +12,8 @@ import numpy as np
 import orjson
 import pytest
 
-from services.bench.accuracy import FieldData, field_data
-from services.bus import MemoryBus, MemoryNetwork
+from bench.accuracy import FieldData, field_data
+from services.runtime.bus import MemoryBus, MemoryNetwork
 from services.tracking.ownership import Candidate, Claim
 from services.tracking.service import TrackingService
 from services.tracking.snapshot import snapshot_path

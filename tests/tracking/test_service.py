@@ -7,8 +7,8 @@ import asyncio
 import numpy as np
 import orjson
 
-from services.bench.accuracy import field_data
-from services.bus import MemoryBus, MemoryNetwork
+from bench.accuracy import field_data
+from services.runtime.bus import MemoryBus, MemoryNetwork
 from services.tracking.service import TrackingService
 from services.tracking.tracker import TrackerConfig
 from shared.contracts import TrackEstimate, decode, encode

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.bench.accuracy import FieldData, field_data
+from bench.accuracy import FieldData, field_data
 from services.tracking.snapshot import (
     SnapshotError,
     pack,

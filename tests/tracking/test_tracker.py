@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.bench.accuracy import FieldData, field_data, track_field
+from bench.accuracy import FieldData, field_data, track_field
 from services.tracking.tracker import Tracker, TrackerConfig
 from shared.contracts import RssiReading, RssiReport
 from shared.site import Site

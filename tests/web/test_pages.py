@@ -29,11 +29,11 @@ import httpx
 import orjson
 import pytest
 
+from field.feed import feed
 from services.api.auth import Authority
 from services.api.settings import ApiSettings
-from services.bus import BusSettings
-from services.bus.zenoh_bus import ZenohBus
-from services.simulator.feed import feed
+from services.runtime.bus import BusSettings
+from services.runtime.bus.zenoh_bus import ZenohBus
 from shared.keys import SiteKeys
 from shared.site import load_site
 

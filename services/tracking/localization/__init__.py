@@ -1,4 +1,5 @@
-"""Localization: RSSI ranging, position fixes, the road constraint and channel calibration.
+"""Localization: RSSI ranging, position fixes, the road-constrained fix and channel calibration
+(the road network itself is ``shared.roads``).
 
 Pure numpy/scipy. A batch of N reports is ``rssi (N, n_sensors)`` in dBm with NaN where a
 sensor was not heard; anchors are ``(n_sensors, 2)`` in the site's local metric frame.
@@ -7,7 +8,6 @@ sensor was not heard; anchors are ``(n_sensors, 2)`` in the site's local metric 
 - ``wapm``: the Weighted Average Power Method and the ``Fixes`` batch type;
 - ``multilateration``: RSSI-domain maximum likelihood (batched Levenberg-Marquardt), the
   study's range-domain multilateration, and road-constrained maximum likelihood;
-- ``projection``: the road network and projection onto it (and the study's line formula);
 - ``calibration``: fitting P0 / gamma / per-sensor offsets, survey and online.
 """
 
@@ -24,7 +24,6 @@ from services.tracking.localization.multilateration import (
     range_multilateration,
     road_ml_fix,
 )
-from services.tracking.localization.projection import Projection, RoadNetwork, project_on_line
 from services.tracking.localization.ranging import (
     horizontal_range,
     range_from_rssi,
@@ -37,14 +36,11 @@ __all__ = [
     "ChannelFit",
     "Fixes",
     "OnlineChannelCalibrator",
-    "Projection",
     "RoadFixes",
-    "RoadNetwork",
     "fit_channel",
     "horizontal_range",
     "ml_cost",
     "ml_fix",
-    "project_on_line",
     "range_from_rssi",
     "range_multilateration",
     "road_ml_fix",

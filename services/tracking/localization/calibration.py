@@ -151,10 +151,10 @@ from scipy import special
 from scipy.spatial import cKDTree
 
 from services.tracking.localization.multilateration import ml_fix, road_ml_fix
-from services.tracking.localization.projection import RoadNetwork
 from services.tracking.localization.ranging import FloatArray
 from services.tracking.localization.sparse import Readings
 from services.tracking.localization.wapm import IntArray
+from shared.roads import RoadNetwork
 
 __all__ = ["ChannelFit", "OnlineChannelCalibrator", "fit_channel", "survey_calibration"]
 

@@ -78,7 +78,6 @@ import numpy as np
 import numpy.typing as npt
 from scipy.optimize import least_squares
 
-from services.tracking.localization.projection import RoadNetwork
 from services.tracking.localization.ranging import (
     FloatArray,
     horizontal_range,
@@ -91,6 +90,7 @@ from services.tracking.localization.wapm import (
     IntArray,
     wapm_fix,
 )
+from shared.roads import RoadNetwork
 
 __all__ = [
     "RoadFixes",

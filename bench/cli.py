@@ -1,0 +1,151 @@
+"""``parkwise bench``: the benchmarks, each printing a table and, last, one JSON line."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import orjson
+import typer
+from rich.console import Console
+
+from bench.hostile import register as register_hostile
+
+__all__ = ["bench_app", "emit_json_line"]
+
+bench_app = typer.Typer(
+    help="Benchmarks: each prints a table and, last, one JSON line.", no_args_is_help=True
+)
+err = Console(stderr=True)
+
+
+def emit_json_line(payload: dict[str, object]) -> None:
+    """The last line of every benchmark: one JSON object on stdout."""
+    sys.stdout.write(orjson.dumps(payload).decode() + "\n")
+    sys.stdout.flush()
+
+
+@bench_app.command("speed")
+def bench_speed(
+    steps: Annotated[int, typer.Option(help="Timed steps per size for the batched engine")] = 20,
+) -> None:
+    """Microseconds per vehicle-step: filterpy reference vs the batched engine."""
+    from bench import speed
+
+    console = Console()
+    result = speed.run(steps=steps, console=console)
+    emit_json_line(
+        {
+            "bench": "speed",
+            "us_per_step_10000": result["us_per_step_10000"],
+            "ratio_vs_filterpy_10000": result["ratio_vs_filterpy_10000"],
+            "max_abs_dx_m": result["max_abs_dx_m"],
+        }
+    )
+
+
+@bench_app.command("accuracy")
+def bench_accuracy(
+    runs: Annotated[int, typer.Option(help="Monte Carlo runs per scored configuration")] = 200,
+    out: Annotated[Path, typer.Option(help="Results folder (Markdown and PNG)")] = Path("results"),
+    seed: Annotated[int, typer.Option()] = 2026,
+) -> None:
+    """Monte Carlo accuracy tables of the tracking pipelines."""
+    from bench import accuracy
+
+    result = accuracy.run(runs=runs, out=out, seed=seed, console=Console())
+    emit_json_line(result)
+
+
+@bench_app.command("gateway")
+def bench_gateway(
+    reports: Annotated[int, typer.Option(min=100, help="Reports per round")] = 20_000,
+    rounds: Annotated[int, typer.Option(min=1, help="Alternating rounds of each relay")] = 3,
+) -> None:
+    """Accepted reports per second through the gateway against a bare Zenoh relay."""
+    from bench import gateway
+
+    emit_json_line(gateway.run(reports=reports, rounds=rounds, console=Console()))
+
+
+@bench_app.command("faults")
+def bench_faults(
+    only: Annotated[
+        list[str] | None, typer.Option("--only", help="Run only this scenario (repeatable)")
+    ] = None,
+    work: Annotated[
+        Path | None, typer.Option(help="Where the logs go (a temporary directory by default)")
+    ] = None,
+) -> None:
+    """Fault injection: kill -9 of parking and tracking, PostgreSQL and router restarts."""
+    import tempfile
+
+    from bench import faults
+
+    console = Console()
+    with tempfile.TemporaryDirectory(prefix="parkwise-faults-") as tmp:
+        figures = faults.run(work or Path(tmp), console, only)
+    emit_json_line(figures)
+    ok = figures["occupancy_lost"] == 0 and figures["max_recovery_s"] is not None
+    raise typer.Exit(0 if ok else 1)
+
+
+@bench_app.command("api")
+def bench_api(
+    duration: Annotated[float, typer.Option(min=1.0, help="Seconds of each load phase")] = 10.0,
+    concurrency: Annotated[int, typer.Option(min=1, help="HTTP clients")] = 16,
+    vehicles: Annotated[int, typer.Option(min=1, help="Live vehicles")] = 200,
+    ws_clients: Annotated[int, typer.Option(min=1, help="WebSocket clients")] = 1000,
+    ws_rate: Annotated[float, typer.Option(min=0.1, help="Probe estimates a second")] = 10.0,
+) -> None:
+    """API latency under load from a second process, and WebSocket fan-out."""
+    from bench.api import run as run_api
+
+    emit_json_line(run_api(duration, concurrency, vehicles, ws_clients, ws_rate, console=err))
+
+
+@bench_app.command("e2e")
+def bench_e2e(
+    vehicles: Annotated[
+        int, typer.Option(min=1, help="Simulated vehicles, 1 report/s each")
+    ] = 5000,
+    duration: Annotated[float, typer.Option(min=3.0, help="Seconds of traffic")] = 30.0,
+    shards: Annotated[int, typer.Option(min=1, help="Tracking shards")] = 2,
+    self_calibrate: Annotated[
+        bool,
+        typer.Option("--self-calibrate/--no-self-calibrate", help="Tracking refits the channel"),
+    ] = True,
+    stages: Annotated[
+        bool, typer.Option("--stages", help="Also time the gateway and tracking outputs")
+    ] = False,
+) -> None:
+    """The whole platform: report publish to position on a WebSocket, and messages lost."""
+    from bench.e2e import run as run_e2e
+
+    emit_json_line(
+        run_e2e(
+            vehicles,
+            duration,
+            shards=shards,
+            console=err,
+            self_calibrate=self_calibrate,
+            stages=stages,
+        )
+    )
+
+
+@bench_app.command("guidance")
+def bench_guidance(
+    spots: Annotated[int, typer.Option(min=100)] = 50_000,
+    queries: Annotated[int, typer.Option(min=100)] = 20_000,
+    seed: Annotated[int, typer.Option()] = 2026,
+) -> None:
+    """Guidance query latency on a generated city."""
+    from bench import guidance
+
+    result = guidance.run(spots=spots, queries=queries, seed=seed, console=Console())
+    emit_json_line(result)
+
+
+register_hostile(bench_app)
