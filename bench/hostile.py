@@ -71,6 +71,7 @@ from rich.table import Table
 from gateway.journal import report_bytes
 from gateway.validation import GatewayLimits, Reason
 from services.runtime.bus import BusSettings, Sample, Subscription
+from services.runtime.clock import wall_ms
 from shared.contracts import (
     ContractError,
     OccupancyEntry,
@@ -125,10 +126,6 @@ Made = tuple[Kind, str, bytes]  # the key's kind, the key's station/sensor chunk
 _IDENT = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.:-]{0,63}")  # shared.contracts.Identifier
 _PH = "@@PH@@"  # a placeholder string, replaced by raw JSON text after serialisation
 _PH_BYTES = b'"' + _PH.encode() + b'"'
-
-
-def _wall_ms() -> int:
-    return time.time_ns() // 1_000_000
 
 
 def _dumps(obj: object) -> bytes:
@@ -1324,7 +1321,7 @@ async def _storm(
         if not await observer.wait_for_subscribers(keys.rssi_report("probe"), timeout_s=30):
             raise RuntimeError("the gateway did not subscribe to the field keys within 30 s")
         # warm-up: one report of each kind through, which also seeds the replays
-        for acc in (traffic.rssi(_wall_ms()), traffic.occupancy(_wall_ms())):
+        for acc in (traffic.rssi(wall_ms()), traffic.occupancy(wall_ms())):
             send_valid(acc)
         deadline = time.monotonic() + 20
         while meas.received + occs.received < 2:
@@ -1343,7 +1340,7 @@ async def _storm(
             if n % 512 == 0 and gateway.poll() is not None:
                 died = True
                 break
-            now = _wall_ms()
+            now = wall_ms()
             if what == VALID:
                 send_valid(traffic.next(now))
             elif what == EDGE:
@@ -1379,7 +1376,7 @@ async def _storm(
         # after the storm: a fresh valid report of each kind still goes through
         accepts_after = False
         if gateway.poll() is None:
-            probe = [traffic.rssi(_wall_ms()), traffic.occupancy(_wall_ms())]
+            probe = [traffic.rssi(wall_ms()), traffic.occupancy(wall_ms())]
             before = meas.received + occs.received
             for acc in probe:
                 send_valid(acc)
@@ -1506,7 +1503,7 @@ def run_hostile(
     console = console or Console()
     t_start = time.perf_counter()
     sensors = [s.id for s in load_site(SITE_PATH).sensors]
-    now_ms = _wall_ms()
+    now_ms = wall_ms()
     gen = generate(n_bad, seed, now_ms, sensors, include_odd_sources=include_odd_sources)
     rng = random.Random(seed + 1)
     traffic = ValidTraffic(sensors, random.Random(seed + 2))

@@ -20,14 +20,11 @@ import orjson
 
 from field.simulator.scenario import random_scenario, simulate_payloads
 from services.runtime.bus import Bus
+from services.runtime.clock import wall_ms
 from shared.keys import SiteKeys
 from shared.site import Site
 
 __all__ = ["feed"]
-
-
-def _wall_ms() -> int:
-    return time.time_ns() // 1_000_000
 
 
 async def _sleep_until(monotonic_s: float) -> None:
@@ -52,7 +49,7 @@ async def feed(
     if speed <= 0:
         raise ValueError("speed must be positive")
     keys = SiteKeys(site.id)
-    start_ms = _wall_ms()
+    start_ms = wall_ms()
     scen = dataclasses.replace(
         random_scenario(site, vehicles, duration_s, seed, stagger_s=start_within_s),
         start_ms=start_ms,

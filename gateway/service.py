@@ -13,11 +13,11 @@ For every message under ``parkwise/<site>/field/**``:
   counted by reason. Nothing a field device sends can stop the loop: every message is
   handled on its own and an unexpected error is logged, counted and survived.
 
-It declares the liveliness token ``.../alive/gateway/<instance>`` and answers
-``.../query/state/rejects`` with its counts since start (accepted, refused by
-kind and reason, and the messages on keys outside the key space: ``bad_keys``, a
-malformed field key, and ``ignored_keys``, a key of no field kind) and the most recent
-refusals.
+It runs on the service runner (``services.runtime.service``), which holds its token
+``.../alive/gateway/<instance>``. It answers ``.../query/state/rejects`` with its counts
+since start (accepted, refused by kind and reason, and the messages on keys outside the
+key space: ``bad_keys``, a malformed field key, and ``ignored_keys``, a key of no field
+kind) and the most recent refusals.
 """
 
 from __future__ import annotations
@@ -26,7 +26,6 @@ import asyncio
 import contextlib
 import logging
 import re
-import time
 from collections import Counter, deque
 from collections.abc import Callable
 from typing import Any
@@ -34,8 +33,10 @@ from typing import Any
 import orjson
 
 from gateway.journal import Journal, entry_bytes, page_bytes
-from gateway.validation import FieldValidator, GatewayLimits, Refusal
+from gateway.settings import GatewaySettings
+from gateway.validation import FieldValidator, Refusal
 from services.runtime.bus import Bus, BusError, Query, QueryRefused
+from services.runtime.clock import wall_ms
 from shared.contracts import JournalHead, Reject, encode
 from shared.keys import KeySpaceError, SiteKeys, parse_occupancy_report, parse_rssi_report
 from shared.site import Site
@@ -53,10 +54,6 @@ def _reject_source(*candidates: str | None) -> str | None:
     return next((c for c in candidates if c and _IDENTIFIER.fullmatch(c)), None)
 
 
-def _wall_ms() -> int:
-    return time.time_ns() // 1_000_000
-
-
 class GatewayService:
     """Validates field reports of one site and routes them on."""
 
@@ -64,35 +61,26 @@ class GatewayService:
         self,
         site: Site,
         bus: Bus,
+        settings: GatewaySettings | None = None,
         *,
-        shards: int = 1,
-        limits: GatewayLimits | None = None,
-        clock_ms: Callable[[], int] = _wall_ms,
-        queue_size: int = 200_000,
-        instance: str = "0",
-        journal_capacity: int = 200_000,
-        heartbeat_ms: int = 1_000,
+        clock_ms: Callable[[], int] = wall_ms,
     ) -> None:
-        if shards < 1:
-            raise ValueError("shards must be >= 1")
+        self.settings = settings = settings or GatewaySettings()
         self.site = site
         self.bus = bus
         self.keys = SiteKeys(site.id)
-        self.shards = shards
-        self.validator = FieldValidator(site, limits)
+        self.shards = settings.shards
+        self.validator = FieldValidator(site, settings.limits)
         self.clock_ms = clock_ms
         self.counters: Counter[str] = self.validator.counters
-        self._last_stats_ms = 0
-        self.queue_size = queue_size
-        self.instance = instance
+        self.instance = settings.instance
         self._sources: dict[str, str] = {}
         self._meas_keys: dict[str, str] = {}
         self._subscription: Any = None
         self.started_ms = clock_ms()
         self.recent: deque[Reject] = deque(maxlen=100)
         self.refused: Counter[tuple[str, str]] = Counter()
-        self.journal = Journal(self.started_ms, journal_capacity)
-        self.heartbeat_ms = heartbeat_ms
+        self.journal = Journal(self.started_ms, settings.journal_capacity)
 
     async def handle(self, key: str, payload: bytes) -> bool:
         """Handle one field message; whether it was accepted."""
@@ -217,25 +205,22 @@ class GatewayService:
             except BusError as exc:  # the next one goes out anyway: they are what shows a gap
                 self.counters["heartbeat_errors"] += 1
                 log.warning("journal heartbeat not sent", extra={"error": str(exc)})
-            await asyncio.sleep(self.heartbeat_ms / 1000)
+            await asyncio.sleep(self.settings.heartbeat_ms / 1000)
+
+    def stats(self) -> dict[str, int]:
+        """The counters since start (the messages a full queue dropped among them)."""
+        if self._subscription is not None:
+            self.counters["dropped_queue_full"] = self._subscription.dropped
+        return dict(self.counters)
 
     async def run(self) -> None:
         """Consume the site's field reports until the subscription ends."""
-        try:
-            await self._serve()
-        finally:
-            if self._subscription is not None:
-                self.counters["dropped_queue_full"] = self._subscription.dropped
-            log.info("final stats", extra=dict(self.counters))
-
-    async def _serve(self) -> None:
         # a deep queue absorbs bursts of field traffic; what overflows it is counted
         with (
-            self.bus.declare_token(self.keys.alive("gateway", self.instance)),
             self.bus.declare_queryable(self.keys.state_queryable("rejects"), self.on_rejects),
             self.bus.declare_queryable(self.keys.journal_query(self.instance), self.on_journal),
             self.bus.subscribe(
-                self.keys.field_reports(), local=False, queue_size=self.queue_size
+                self.keys.field_reports(), local=False, queue_size=self.settings.queue_size
             ) as samples,
         ):
             self._subscription = samples
@@ -249,10 +234,6 @@ class GatewayService:
 
     async def _consume(self, samples: Any) -> None:
         async for sample in samples:
-            now = self.clock_ms()
-            if now - self._last_stats_ms >= 10_000:
-                self._last_stats_ms = now
-                log.info("stats", extra=dict(self.counters))
             try:
                 await self.handle(sample.key, bytes(sample.payload))
             except Exception:  # a bug must not stop the door for field data

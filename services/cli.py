@@ -201,144 +201,189 @@ def router(
     raise typer.Exit(router_main(args))
 
 
+def _settings(cls: Any, **given: Any) -> Any:
+    """A service's settings: the environment, with the options given on top; exit 2 if bad."""
+    from services.runtime.settings import SettingsError, load_settings
+
+    try:
+        return load_settings(cls, **given)
+    except SettingsError as exc:
+        err.print(f"[red]{exc}[/]")
+        raise typer.Exit(2) from exc
+
+
+ServiceSiteArg = Annotated[
+    str | None,
+    typer.Argument(help="Site file or shipped site id (else the service's SITE setting)"),
+]
+InstanceOpt = Annotated[
+    str | None, typer.Option(help="This instance's name (health token, stats); unique")
+]
+
+
 @app.command()
 def gateway(
-    site: SiteArg,
-    shards: Annotated[int, typer.Option(min=1, help="Tracking shards to spread vehicles over")] = 1,
-    instance: Annotated[
-        str,
-        typer.Option(help="This gateway's name (its journal and liveliness token); unique"),
-    ] = "0",
+    site: ServiceSiteArg = None,
+    shards: Annotated[
+        int | None, typer.Option(min=1, help="Tracking shards to spread vehicles over [1]")
+    ] = None,
+    instance: InstanceOpt = None,
     journal_capacity: Annotated[
-        int,
+        int | None,
         typer.Option(min=1, help="Accepted occupancy reports kept in full for recovery"),
-    ] = 200_000,
+    ] = None,
     connect: ConnectOpt = None,
 ) -> None:
-    """The gateway: validates field reports, routes them on, publishes refusals."""
+    """The gateway: validates field reports, routes them on, publishes refusals
+    (settings: PARKWISE_GATEWAY_*)."""
     from gateway.service import GatewayService
-    from services.runtime.service import configure_logging, serve
+    from gateway.settings import GatewaySettings
+    from services.runtime.service import run_service
 
-    s = open_site(site)
-    configure_logging("gateway")
-
-    async def main(bus: Any) -> None:
-        await GatewayService(
-            s, bus, shards=shards, instance=instance, journal_capacity=journal_capacity
-        ).run()
-
-    raise typer.Exit(serve("gateway", main, _bus_settings(connect)))
+    settings = _settings(
+        GatewaySettings,
+        site=site,
+        shards=shards,
+        instance=instance,
+        journal_capacity=journal_capacity,
+    )
+    code = run_service(
+        "gateway",
+        settings,
+        lambda s, bus: GatewayService(s, bus, settings),
+        bus_settings=_bus_settings(connect),
+    )
+    raise typer.Exit(code)
 
 
 @app.command()
 def tracking(
-    site: SiteArg,
-    shard: Annotated[list[int], typer.Option(help="Shard(s) this instance owns")] = [0],  # noqa: B006
-    shards: Annotated[int, typer.Option(min=1, help="Total number of shards")] = 1,
-    tick_ms: Annotated[int, typer.Option(min=1, max=1000)] = 20,
+    site: ServiceSiteArg = None,
+    shard: Annotated[
+        list[int] | None, typer.Option(help="Shard(s) this instance wants to own [0]")
+    ] = None,
+    shards: Annotated[int | None, typer.Option(min=1, help="Total number of shards [1]")] = None,
+    tick_ms: Annotated[int | None, typer.Option(min=1, max=1000, help="Batching tick")] = None,
     self_calibrate: Annotated[
-        bool,
+        bool | None,
         typer.Option(
             "--self-calibrate/--no-self-calibrate",
-            help="Refit the radio channel from live reports (off for a surveyed site)",
+            help="Refit the radio channel from live reports (off for a surveyed site) [on]",
+            show_default=False,
         ),
-    ] = True,
+    ] = None,
     instance: Annotated[
         str | None,
         typer.Option(
-            help="Instance name (stats at query/state/tracking/NAME); default tracking-<shards>."
-            " Give each instance of the same shards its own"
+            help="Instance name (health token, stats at query/state/tracking/NAME);"
+            " default tracking-<shards>. Give each instance of the same shards its own"
         ),
     ] = None,
     standby: Annotated[
-        bool,
+        bool | None,
         typer.Option(
             "--standby/--no-standby",
             help="While another instance owns a shard, keep its snapshots and recent reports"
-            " to take over without a gap (--no-standby: resume from --state-dir only)",
+            " to take over without a gap (--no-standby: resume from --state-dir only) [on]",
+            show_default=False,
         ),
-    ] = True,
+    ] = None,
     state_dir: Annotated[
         Path | None,
         typer.Option(help="Write each owned shard's snapshot here; resume from it at start"),
     ] = None,
     snapshot_ms: Annotated[
-        int, typer.Option(min=10, max=60_000, help="Snapshot period of an owned shard")
-    ] = 500,
+        int | None, typer.Option(min=10, max=60_000, help="Snapshot period of an owned shard")
+    ] = None,
     settle_ms: Annotated[
-        int,
+        int | None,
         typer.Option(
             min=0, max=60_000, help="Watch the other candidates this long before claiming"
         ),
-    ] = 500,
+    ] = None,
     connect: ConnectOpt = None,
 ) -> None:
-    """A tracking instance: one IMM / road tracker per vehicle of the shards it owns."""
-    from services.runtime.service import configure_logging, serve
+    """A tracking instance: one tracker per vehicle of the shards it owns
+    (settings: PARKWISE_TRACKING_*)."""
+    from services.runtime.service import run_service
     from services.tracking.service import TrackingService
-    from services.tracking.tracker import TrackerConfig
+    from services.tracking.settings import TrackingSettings
 
-    s = open_site(site)
-    configure_logging("tracking")
+    settings = _settings(
+        TrackingSettings,
+        site=site,
+        shard=shard,
+        shards=shards,
+        tick_ms=tick_ms,
+        self_calibrate=self_calibrate,
+        instance=instance,
+        standby=standby,
+        state_dir=state_dir,
+        snapshot_ms=snapshot_ms,
+        settle_ms=settle_ms,
+    )
+    code = run_service(
+        "tracking",
+        settings,
+        lambda s, bus: TrackingService.from_settings(s, bus, settings),
+        bus_settings=_bus_settings(connect),
+    )
+    raise typer.Exit(code)
 
-    async def main(bus: Any) -> None:
-        await TrackingService(
-            s,
-            bus,
-            shards=shard,
-            n_shards=shards,
-            config=TrackerConfig(self_calibrate=self_calibrate),
-            tick_ms=tick_ms,
-            instance=instance or f"tracking-{'-'.join(map(str, shard))}",
-            standby=standby,
-            state_dir=state_dir,
-            snapshot_ms=snapshot_ms,
-            settle_ms=settle_ms,
-        ).run()
 
-    raise typer.Exit(serve("tracking", main, _bus_settings(connect)))
+def _engine(database_url: str) -> Any:
+    """The database engine of a URL (a SQLite file's folder made first)."""
+    from services.parking.store import make_engine
+
+    if database_url.startswith("sqlite:///"):
+        Path(database_url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
+    return make_engine(database_url)
+
+
+DatabaseOpt = Annotated[
+    str | None,
+    typer.Option(
+        help="SQLAlchemy URL (PARKWISE_PARKING_DATABASE_URL or DATABASE_URL;"
+        " the SQLite file var/parkwise.db by default)"
+    ),
+]
 
 
 @app.command()
 def parking(
-    site: SiteArg,
-    database_url: Annotated[
-        str, typer.Option(envvar="DATABASE_URL", help="SQLAlchemy URL (SQLite file by default)")
-    ] = "sqlite:///var/parkwise.db",
+    site: ServiceSiteArg = None,
+    database_url: DatabaseOpt = None,
     connect: ConnectOpt = None,
 ) -> None:
-    """The parking service: occupancy, zone counts, panels and guidance, persisted."""
+    """The parking service: occupancy, zone counts, panels and guidance, persisted
+    (settings: PARKWISE_PARKING_*)."""
     from services.parking.service import ParkingService
-    from services.parking.store import make_engine, migrate
-    from services.runtime.service import configure_logging, serve
+    from services.parking.settings import ParkingSettings
+    from services.parking.store import migrate
+    from services.runtime.service import run_service
 
-    s = open_site(site)
-    configure_logging("parking")
-    if database_url.startswith("sqlite:///"):
-        Path(database_url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
-    engine = make_engine(database_url)
+    settings = _settings(ParkingSettings, site=site, database_url=database_url)
+    engine = _engine(settings.database_url)
     migrate(engine)
-
-    async def main(bus: Any) -> None:
-        await ParkingService(s, bus, engine).run()
-
-    raise typer.Exit(serve("parking", main, _bus_settings(connect)))
+    code = run_service(
+        "parking",
+        settings,
+        lambda s, bus: ParkingService.from_settings(s, bus, engine, settings),
+        bus_settings=_bus_settings(connect),
+    )
+    raise typer.Exit(code)
 
 
 @app.command("db-migrate")
-def db_migrate(
-    database_url: Annotated[
-        str, typer.Option(envvar="DATABASE_URL", help="SQLAlchemy URL (SQLite file by default)")
-    ] = "sqlite:///var/parkwise.db",
-) -> None:
+def db_migrate(database_url: DatabaseOpt = None) -> None:
     """Bring the parking database to the newest schema (Alembic), then exit."""
     from sqlalchemy.exc import OperationalError
 
-    from services.parking.store import make_engine, migrate
+    from services.parking.settings import ParkingSettings
+    from services.parking.store import migrate
 
-    if database_url.startswith("sqlite:///"):
-        Path(database_url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
-    engine = make_engine(database_url)
+    settings = _settings(ParkingSettings, database_url=database_url)
+    engine = _engine(settings.database_url)
     try:
         migrate(engine)
     except OperationalError as exc:
@@ -360,7 +405,8 @@ def feed(
 ) -> None:
     """Simulated base stations and spot sensors, publishing on the bus in real time."""
     from field.feed import feed as run_feed
-    from services.runtime.service import configure_logging, serve
+    from services.runtime.logs import configure_logging
+    from services.runtime.service import serve
 
     s = open_site(site)
     configure_logging("feed")
@@ -410,49 +456,22 @@ def api(
     ] = None,
     host: Annotated[str | None, typer.Option(help="Listen address (PARKWISE_API_HOST)")] = None,
     port: Annotated[int | None, typer.Option(help="Listen port (PARKWISE_API_PORT)")] = None,
+    instance: InstanceOpt = None,
     connect: ConnectOpt = None,
 ) -> None:
     """The public API: REST, WebSocket, NGSI-LD and DATEX II (settings: PARKWISE_API_*)."""
-    import uvicorn
-    from pydantic import ValidationError
-
-    from services.api.app import create_app
+    from services.api.service import ApiService
     from services.api.settings import ApiSettings
-    from services.runtime.service import configure_logging
+    from services.runtime.service import run_service
 
-    overrides = {k: v for k, v in {"site": site, "host": host, "port": port}.items() if v}
-    try:
-        settings = ApiSettings(**overrides)  # type: ignore[arg-type]
-    except ValidationError as exc:
-        err.print(f"[red]invalid API settings:[/] {exc}")
-        raise typer.Exit(2) from exc
-    configure_logging("api", settings.log_level)
-    bus_settings = _bus_settings(connect)
-
-    async def open_bus() -> Any:
-        from services.runtime.bus.zenoh_bus import ZenohBus
-
-        return await ZenohBus.open(bus_settings)
-
-    application = create_app(settings, site=open_site(settings.site), bus_factory=open_bus)
-    # uvicorn re-raises the stop signal once it has shut down; what it then meets is this
-    # handler, so a stop on SIGTERM or SIGINT is a clean exit (status 0) like every service
-    import signal
-
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: sys.exit(0))
-    uvicorn.run(
-        application,
-        host=settings.host,
-        port=settings.port,
-        log_config=None,
-        access_log=False,
-        ws_max_size=64 * 1024,
-        ws_per_message_deflate=settings.ws_compression,
-        ws_ping_interval=20.0,
-        ws_ping_timeout=20.0,
-        timeout_graceful_shutdown=5,
+    settings = _settings(ApiSettings, site=site, host=host, port=port, instance=instance)
+    code = run_service(
+        "api",
+        settings,
+        lambda s, bus: ApiService(s, bus, settings),
+        bus_settings=_bus_settings(connect),
     )
+    raise typer.Exit(code)
 
 
 @app.command()

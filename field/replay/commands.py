@@ -26,7 +26,6 @@ from services.runtime.bus import Bus, BusConnectError, BusSettings
 __all__ = ["SeqBase", "demo_traces_command", "record_command", "register", "replay_command"]
 
 T = TypeVar("T")
-SITES_DIR = Path(__file__).resolve().parents[2] / "deploy" / "sites"
 err = Console(stderr=True)
 
 ConnectOpt = Annotated[
@@ -54,13 +53,15 @@ def register(app: typer.Typer) -> None:
 
 def _site_id(site: str) -> str:
     """The site id of a site file, of a shipped site, or ``site`` itself if it is an id."""
+    from services.runtime.sites import resolve_site_path
     from shared.keys import KeySpaceError, check_chunk
     from shared.site import SiteError, load_site
 
-    path = Path(site)
-    if not path.exists():
-        path = SITES_DIR / f"{site}.geojson"
-    if path.exists():
+    try:
+        path = resolve_site_path(site)
+    except FileNotFoundError:
+        pass
+    else:
         try:
             return load_site(path).id
         except SiteError as exc:

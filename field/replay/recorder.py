@@ -36,6 +36,7 @@ from pydantic import BaseModel
 
 from field.simulator.trace import CONTRACTS, make_header, write_trace
 from services.runtime.bus import Bus, Sample, Subscription
+from services.runtime.clock import wall_ms
 from shared.contracts import ContractError, validate
 from shared.keys import KeySpaceError, SiteKeys, parse_occupancy_report, parse_rssi_report
 
@@ -44,10 +45,6 @@ __all__ = ["MAX_PAYLOAD_BYTES", "FieldClassifier", "RecordSummary", "record"]
 MAX_PAYLOAD_BYTES = 1 << 20
 QUEUE_SIZE = 200_000
 _SOURCE_FIELD = {"rssi": "station", "occupancy": "sensor", "truth": "vehicle"}
-
-
-def _wall_ms() -> int:
-    return time.time_ns() // 1_000_000
 
 
 class FieldClassifier:
@@ -157,7 +154,7 @@ async def record(
     subs: list[Subscription[Sample]] = [
         bus.subscribe(expr, queue_size=QUEUE_SIZE) for expr in exprs
     ]
-    start_ms = _wall_ms()
+    start_ms = wall_ms()
     t0 = time.monotonic()
     header = make_header(
         keys.site,

@@ -38,6 +38,7 @@ from field.replay.schedule import (
 )
 from field.simulator.trace import TraceHeader, read_trace
 from services.runtime.bus import Bus
+from services.runtime.clock import wall_ms
 from shared.keys import SiteKeys
 
 __all__ = ["ReplayProgress", "ReplaySummary", "TracePlan", "plan_replay", "replay"]
@@ -45,10 +46,6 @@ __all__ = ["ReplayProgress", "ReplaySummary", "TracePlan", "plan_replay", "repla
 TRUTH_GRACE_S = 0.5
 YIELD_EVERY = 256
 PROGRESS_EVERY = 64
-
-
-def _wall_ms() -> int:
-    return time.time_ns() // 1_000_000
 
 
 @dataclass(frozen=True)
@@ -167,7 +164,7 @@ async def replay(
     first_keys = {kind: publish_key[kind](src) for kind, src in scan.first_source.items()}
     await _wait_for_subscribers(bus, first_keys, wait_s, summary, stop)
 
-    start_wall_ms = _wall_ms()
+    start_wall_ms = wall_ms()
     loop_plan: LoopPlan = scan.plan(gap_ms=gap_ms, seq_base=start_wall_ms if seq_from_clock else 0)
     t0 = time.monotonic()
     pacer = Pacer(speed, t0, start_wall_ms, max_lag_s=max_lag_s)

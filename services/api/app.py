@@ -1,17 +1,16 @@
 """The FastAPI application: REST under ``/api/v1``, the WebSocket, standards, operations.
 
-``create_app(settings)`` builds it; the lifespan opens the Zenoh session (or uses the bus
-it is given, for tests), follows the bus (``LiveState``) and runs the WebSocket
-heartbeat. The process keeps no state of its own beyond that cache: reads of spots,
-zones, panels, sensors, history and guidance are answered by the parking service's
-queryables, reject counts by the gateway's, so replicas behind a load balancer agree.
+``create_app(settings, bus=...)`` builds it on a bus someone else owns (the service
+runner in the API process: ``services.api.service``); the lifespan follows the bus
+(``LiveState``) and runs the WebSocket heartbeat. The process keeps no state of its own
+beyond that cache: reads of spots, zones, panels, sensors, history and guidance are
+answered by the parking service's queryables, reject counts by the gateway's, so replicas
+behind a load balancer agree.
 
-Its own session the API opens as every service does (``services.runtime.open_bus``):
-with no router yet it waits for one, until a stop signal. When the router goes away the
-WebSocket clients stay connected and keep their heartbeats; when parking is reachable
-again (``LiveState.on_parking_back``) each zone, panel and ``all`` topic gets a fresh
-snapshot, asked of parking once per topic, so a client that missed changes meanwhile
-catches up without waiting for the next one.
+When the router goes away the WebSocket clients stay connected and keep their
+heartbeats; when parking is reachable again (``LiveState.on_parking_back``) each zone,
+panel and ``all`` topic gets a fresh snapshot, asked of parking once per topic, so a
+client that missed changes meanwhile catches up without waiting for the next one.
 """
 
 from __future__ import annotations
@@ -19,8 +18,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import signal
-import threading
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable, MutableMapping
 from contextlib import asynccontextmanager
@@ -153,10 +150,10 @@ def create_app(
     settings: ApiSettings | None = None,
     *,
     site: Site | None = None,
-    bus: Bus | None = None,
-    bus_factory: Callable[[], Awaitable[Bus]] | None = None,
+    bus: Bus,
 ) -> FastAPI:
-    """The API of one site. With ``bus`` given it is used as is (and not closed)."""
+    """The API of one site on ``bus`` (opened and closed by whoever owns it: the service
+    runner in the API process, a test's fixture)."""
     from services.api import routes, ws
 
     settings = settings or ApiSettings()
@@ -167,18 +164,7 @@ def create_app(
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        own_bus = bus is None
-        if bus is not None:
-            the_bus = bus
-        else:
-            opened = await _open_own_bus(bus_factory)
-            if opened is None:
-                # stopped while waiting: uvicorn exits as after any stop (a failed startup
-                # would exit with status 3), and nothing is left to close
-                log.info("api stopped before the bus opened")
-                yield
-                return
-            the_bus = opened
+        the_bus = bus
 
         async def refresh_clients() -> None:
             await _refresh_snapshots(app, hub)
@@ -195,7 +181,6 @@ def create_app(
         app.state.live = live
         live.start()
         heartbeat = asyncio.create_task(ws.heartbeat(app))
-        token = the_bus.declare_token(keys.alive("api", f"pid-{_pid()}"))
         log.info("api started", extra={"site": site.id})
         try:
             yield
@@ -205,9 +190,6 @@ def create_app(
                 await heartbeat
             await ws.close_all(app)
             await live.stop()
-            token.close()
-            if own_bus:
-                await the_bus.close()
             log.info("api stopped")
 
     app = FastAPI(
@@ -270,45 +252,6 @@ def create_app(
     return app
 
 
-async def _open_own_bus(factory: Callable[[], Awaitable[Bus]] | None) -> Bus | None:
-    """The API's own session, waiting for the router (None if stopped while waiting).
-
-    uvicorn's signal handlers only flag the server, which waits for this startup to end;
-    so while waiting, SIGINT/SIGTERM also end the wait (uvicorn's handler still runs).
-    """
-    from services.runtime.service import open_bus
-
-    if factory is None:
-        from services.runtime.bus import BusSettings
-        from services.runtime.bus.zenoh_bus import ZenohBus
-
-        bus_settings = BusSettings()
-
-        async def default_factory() -> Bus:
-            return await ZenohBus.open(bus_settings)
-
-        factory = default_factory
-    loop = asyncio.get_running_loop()
-    stop = asyncio.Event()
-    previous: dict[int, Any] = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            before = signal.getsignal(sig)
-
-            def chained(signum: int, frame: Any, before: Any = before) -> None:
-                loop.call_soon_threadsafe(stop.set)
-                if callable(before):
-                    before(signum, frame)
-
-            previous[sig] = before
-            signal.signal(sig, chained)
-    try:
-        return await open_bus(factory, stop, log)
-    finally:
-        for number, handler in previous.items():
-            signal.signal(number, handler)
-
-
 async def _refresh_snapshots(app: FastAPI, hub: Hub) -> None:
     """A fresh snapshot of every zone, panel and ``all`` topic to its clients, one ask each."""
     from services.api.hub import Client
@@ -328,9 +271,3 @@ async def _refresh_snapshots(app: FastAPI, hub: Hub) -> None:
             for f in frames:
                 c.offer(f)
     log.info("snapshots refreshed", extra={"topics": len(topics)})
-
-
-def _pid() -> int:
-    import os
-
-    return os.getpid()

@@ -15,11 +15,14 @@ not an argon2 hash: a city deployment cannot run on defaults by accident.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Annotated, Literal
 
 from pydantic import Field, SecretStr, field_validator, model_validator
-from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+from pydantic_settings import NoDecode, SettingsConfigDict
+
+from services.runtime.settings import ServiceSettings
 
 __all__ = ["DEV_OPERATOR", "DEV_PASSWORD", "DEV_SECRET", "ApiSettings"]
 
@@ -35,12 +38,15 @@ def _built_web_clients() -> Path | None:
     return WEB_DIST if (WEB_DIST / "index.html").is_file() else None
 
 
-class ApiSettings(BaseSettings):
+class ApiSettings(ServiceSettings):
     """Everything the API process is configured with."""
 
-    model_config = SettingsConfigDict(env_prefix="PARKWISE_API_", extra="forbid", frozen=True)
+    model_config = SettingsConfigDict(env_prefix="PARKWISE_API_")
 
-    site: str = Field(default="uab-campus", description="Site file or shipped site id")
+    instance: str = Field(
+        default_factory=lambda: f"pid-{os.getpid()}",
+        description="This replica's name (its health token); pid-<process id> by default",
+    )
     mode: Literal["development", "production"] = "development"
     host: str = "127.0.0.1"
     port: int = Field(default=8000, ge=1, le=65535)
@@ -68,7 +74,6 @@ class ApiSettings(BaseSettings):
         default_factory=_built_web_clients, description="web clients to serve at / (built ones)"
     )
     tile_url: str | None = Field(default=None, description="map tile URL template (optional)")
-    log_level: str = "INFO"
 
     @field_validator("cors_origins", mode="before")
     @classmethod

@@ -38,7 +38,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import time
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
@@ -51,6 +50,7 @@ from sqlalchemy.orm import Session
 from services.parking.guidance import GuidanceEngine, PanelBoard
 from services.parking.journal import Cursor, Decision, JournalFollower
 from services.parking.occupancy import OccupancyBook, SpotChange
+from services.parking.settings import ParkingSettings
 from services.parking.store import (
     AuditRecord,
     SensorRecord,
@@ -72,6 +72,7 @@ from services.parking.store import (
 from services.parking.writer import DbWriter
 from services.parking.zones import ZoneCounter
 from services.runtime.bus import Bus, BusError, Query, QueryRefused, Sample
+from services.runtime.clock import monotonic_ms, wall_ms
 from shared.contracts import (
     ContractError,
     GuidanceAnswer,
@@ -115,15 +116,6 @@ STATE_TOPICS = (
 log = logging.getLogger("parkwise.parking")
 
 
-def _wall_ms() -> int:
-    return time.time_ns() // 1_000_000
-
-
-def _tick_ms() -> int:
-    """Monotonic milliseconds: the journal follower's timers (never the report clock)."""
-    return time.monotonic_ns() // 1_000_000
-
-
 @dataclass
 class OccupancyWrite:
     """What a batch of journal entries leaves to write: the history rows, the sensors' last
@@ -160,7 +152,7 @@ class ParkingService:
         bus: Bus,
         engine: Engine,
         *,
-        clock_ms: Callable[[], int] = _wall_ms,
+        clock_ms: Callable[[], int] = wall_ms,
         history_interval_ms: int = 2_000,
         history_retention_ms: int = 24 * 3_600_000,
         low_battery_v: float = 2.7,
@@ -202,6 +194,24 @@ class ParkingService:
         self._pruned_ms = 0
         self.counters: Counter[str] = Counter()
 
+    @classmethod
+    def from_settings(
+        cls, site: Site, bus: Bus, engine: Engine, settings: ParkingSettings
+    ) -> ParkingService:
+        """The service ``settings`` describe (``services.parking.settings``)."""
+        return cls(
+            site,
+            bus,
+            engine,
+            history_interval_ms=settings.history_interval_ms,
+            history_retention_ms=settings.history_retention_ms,
+            low_battery_v=settings.low_battery_v,
+            vehicle_max_age_ms=settings.vehicle_max_age_ms,
+            journal_grace_ms=settings.journal_grace_ms,
+            journal_page=settings.journal_page,
+            unreachable_after_ms=settings.unreachable_after_ms,
+        )
+
     def _restore(self) -> list[Cursor]:
         """The book, the sensors' gateways, the spots' change times and the journal cursors,
         as the database has them; the cursors are returned."""
@@ -223,7 +233,7 @@ class ParkingService:
 
     async def on_entries(self, payloads: Sequence[bytes]) -> list[SpotChange]:
         """Apply a batch of journal entries from the bus; persist and publish the changes."""
-        now, tick = self.clock_ms(), _tick_ms()
+        now, tick = self.clock_ms(), monotonic_ms()
         decision = Decision()
         for payload in payloads:
             try:
@@ -245,7 +255,7 @@ class ParkingService:
         except ContractError as exc:
             self.counters[f"bad_head_{exc.reason}"] += 1
             return
-        tick = _tick_ms()
+        tick = monotonic_ms()
         await self.act(self.follower.on_head(head, tick), self.clock_ms())
         if self.follower.recovery(tick):
             self._gap.set()
@@ -280,6 +290,10 @@ class ParkingService:
         await self._commit(changes, records, cursors)
         return changes
 
+    def stats(self) -> dict[str, object]:
+        """The counters and the journal's figures (logged by the service runner)."""
+        return {**self.counters, **self.journal_stats()}
+
     def journal_stats(self) -> dict[str, object]:
         """The journal cursors, what recovery did, and the database writer's state."""
         f = self.follower
@@ -296,7 +310,7 @@ class ParkingService:
 
     async def recover(self) -> None:
         """Ask the gateways' journals for every gap that is due (until none is)."""
-        tick = _tick_ms()
+        tick = monotonic_ms()
         for gateway, epoch, after in self.follower.recovery(tick):
             if tick - self._asked_ms.get(gateway, -1000) < 200:
                 continue  # at most 5 questions a second per gateway
@@ -316,7 +330,7 @@ class ParkingService:
             except (BusError, ContractError) as exc:
                 self.counters["journal_query_failed"] += 1
                 log.warning("journal query failed", extra={"gateway": gateway, "error": str(exc)})
-            now, tick = self.clock_ms(), _tick_ms()
+            now, tick = self.clock_ms(), monotonic_ms()
             if page is None:
                 since = self._failing_since.setdefault(gateway, tick)
                 gone = gateway not in self.live_gateways
@@ -716,7 +730,6 @@ class ParkingService:
                 for topic in STATE_TOPICS
             ),
         ]
-        token = self.bus.declare_token(self.keys.alive("parking", "0"))
 
         async def consume_changes() -> None:
             async for sample in changes:
@@ -773,7 +786,6 @@ class ParkingService:
                 await asyncio.sleep(1.0)
                 await self.housekeeping()
         finally:
-            log.info("final stats", extra={**self.counters, **self.journal_stats()})
             for t in tasks:
                 t.cancel()
                 with contextlib.suppress(asyncio.CancelledError):
@@ -782,5 +794,4 @@ class ParkingService:
                 sub.close()
             for q in qs:
                 q.close()
-            token.close()
             await self.writer.close()

@@ -1,4 +1,22 @@
-"""Running a service process: logging, the bus session, and a clean stop on SIGINT/SIGTERM.
+"""The service skeleton: every Parkwise service process runs the same way.
+
+``run_service(name, settings, build)`` is the whole life of a service process:
+
+1. structured logging (``services.runtime.logs``) at the settings' level;
+2. the site loaded from ``settings.site`` (a refusal names the feature and field; exit
+   status 2, nothing opened);
+3. the bus opened, waiting for the router (``open_bus``, below);
+4. the service built on it, ``build(site, bus)``, and its health token declared:
+   ``alive/<name>/<settings.instance>``, held as long as the process is up, whatever role
+   the instance has (a tracking standby holds one too);
+5. ``service.run()`` until it returns or a stop signal (SIGINT, SIGTERM) comes; meanwhile
+   ``service.stats()`` is logged every ``settings.stats_interval_s``;
+6. a graceful stop: ``run()`` is cancelled (its ``finally`` blocks clean up), the final
+   stats are logged, the token is withdrawn and the bus closed. Exit status 0, or 1 when
+   the service failed.
+
+A service is anything with ``async run()`` and ``stats()`` (the ``Service`` protocol); its
+constructor only stores what it is given: start-up work belongs in ``run()``.
 
 A service started before its router waits for it: ``open_bus`` tries to open the
 session again (each attempt waits up to the bus's ``open_timeout_s``, a warning logged
@@ -13,48 +31,32 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import logging
 import signal
-import sys
-import time
-from collections.abc import Awaitable, Callable, Coroutine
-from typing import Any
+from collections.abc import Awaitable, Callable, Coroutine, Mapping
+from typing import Any, Protocol
 
 from services.runtime.bus import Bus, BusConnectError, BusSettings
 from services.runtime.bus.zenoh_bus import ZenohBus
+from services.runtime.logs import configure_logging
+from services.runtime.settings import ServiceSettings
+from services.runtime.sites import resolve_site_path
+from shared.keys import SiteKeys
+from shared.site import Site, SiteError, load_site
 
-__all__ = ["JsonFormatter", "configure_logging", "open_bus", "serve"]
-
-
-class JsonFormatter(logging.Formatter):
-    """One JSON object a line: time, level, service, message and the structured fields."""
-
-    _skip = frozenset(vars(logging.makeLogRecord({})))
-
-    def __init__(self, service: str) -> None:
-        super().__init__()
-        self.service = service
-
-    def format(self, record: logging.LogRecord) -> str:
-        out: dict[str, Any] = {
-            "ts": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created))
-            + f".{int(record.msecs):03d}Z",
-            "level": record.levelname.lower(),
-            "service": self.service,
-            "msg": record.getMessage(),
-        }
-        out.update({k: v for k, v in vars(record).items() if k not in self._skip})
-        if record.exc_info:
-            out["exc"] = self.formatException(record.exc_info)
-        return json.dumps(out, default=str)
+__all__ = ["Service", "open_bus", "run_service", "serve"]
 
 
-def configure_logging(service: str, level: str = "INFO") -> None:
-    """Structured JSON logs on stderr."""
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(JsonFormatter(service))
-    logging.basicConfig(level=level.upper(), handlers=[handler], force=True)
+class Service(Protocol):
+    """A Parkwise service, built on an open bus and run until it is cancelled."""
+
+    async def run(self) -> None:
+        """Serve until cancelled (or until there is nothing left to serve)."""
+        ...
+
+    def stats(self) -> Mapping[str, object]:
+        """The service's counters, logged periodically and at the stop."""
+        ...
 
 
 async def open_bus(
@@ -131,3 +133,41 @@ def serve(
         log.exception("service failed")
         return 1
     return 0
+
+
+async def _log_stats(service: Service, every_s: float, log: logging.Logger) -> None:
+    while True:
+        await asyncio.sleep(every_s)
+        log.info("stats", extra=dict(service.stats()))
+
+
+def run_service(
+    name: str,
+    settings: ServiceSettings,
+    build: Callable[[Site, Bus], Service],
+    *,
+    bus_settings: BusSettings | None = None,
+) -> int:
+    """Run the service ``name`` built by ``build`` (see the module docstring); exit status."""
+    configure_logging(name, settings.log_level)
+    log = logging.getLogger(f"parkwise.{name}")
+    try:
+        site = load_site(resolve_site_path(settings.site))
+    except (FileNotFoundError, SiteError) as exc:
+        log.error("cannot load the site", extra={"site": settings.site, "error": str(exc)})
+        return 2
+    token_key = SiteKeys(site.id).alive(name, settings.instance)
+
+    async def main(bus: Bus) -> None:
+        service = build(site, bus)
+        stats = asyncio.create_task(_log_stats(service, settings.stats_interval_s, log))
+        try:
+            with bus.declare_token(token_key):
+                await service.run()
+        finally:
+            stats.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await stats
+            log.info("final stats", extra=dict(service.stats()))
+
+    return serve(name, main, bus_settings or BusSettings())

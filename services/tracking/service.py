@@ -33,7 +33,6 @@ import asyncio
 import contextlib
 import logging
 import math
-import time
 from collections import Counter, deque
 from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import dataclass, field
@@ -43,7 +42,9 @@ from typing import Any, Literal
 import orjson
 
 from services.runtime.bus import Bus, LivelinessEvent, Query, Sample, Subscription, Token
+from services.runtime.clock import wall_ms
 from services.tracking.ownership import Candidate, Claim
+from services.tracking.settings import TrackingSettings
 from services.tracking.snapshot import (
     SnapshotError,
     peek,
@@ -61,10 +62,6 @@ __all__ = ["TrackingService"]
 log = logging.getLogger("parkwise.tracking")
 
 EventKind = Literal["meas", "snapshot", "candidate", "owner"]
-
-
-def _wall_ms() -> int:
-    return time.time_ns() // 1_000_000
 
 
 @dataclass
@@ -100,7 +97,7 @@ class TrackingService:
         tick_ms: int = 20,
         instance: str = "tracking",
         queue_size: int = 200_000,
-        clock_ms: Callable[[], int] = _wall_ms,
+        clock_ms: Callable[[], int] = wall_ms,
         standby: bool = True,
         state_dir: Path | None = None,
         snapshot_ms: int = 500,
@@ -135,7 +132,24 @@ class TrackingService:
         self._events: asyncio.Queue[tuple[EventKind, int, Any]] = asyncio.Queue()
         self._tasks: list[asyncio.Task[None]] = []
         self._closing: list[Subscription[Any] | Token] = []
-        self._last_stats_ms = 0
+
+    @classmethod
+    def from_settings(cls, site: Site, bus: Bus, settings: TrackingSettings) -> TrackingService:
+        """The instance ``settings`` describe (``services.tracking.settings``)."""
+        return cls(
+            site,
+            bus,
+            shards=settings.shard,
+            n_shards=settings.shards,
+            config=TrackerConfig(self_calibrate=settings.self_calibrate),
+            tick_ms=settings.tick_ms,
+            instance=settings.instance,
+            queue_size=settings.queue_size,
+            standby=settings.standby,
+            state_dir=settings.state_dir,
+            snapshot_ms=settings.snapshot_ms,
+            settle_ms=settings.settle_ms,
+        )
 
     # -- tracking ------------------------------------------------------------------------
 
@@ -174,9 +188,6 @@ class TrackingService:
             for est in sh.tracker.coast(now_ms):
                 await self.bus.publish(self.keys.track(est.vehicle), encode(est))
                 self.counters["coasting_estimates"] += 1
-        if now_ms - self._last_stats_ms >= 10_000:
-            self._last_stats_ms = now_ms
-            log.info("stats", extra=self.stats())
 
     # -- snapshots -----------------------------------------------------------------------
 
@@ -465,7 +476,6 @@ class TrackingService:
                     self.counters["internal_errors"] += 1
                     log.exception("tracking tick failed")
         finally:
-            log.info("final stats", extra=self.stats())
             for t in self._tasks:
                 t.cancel()
             for sh in self._shards.values():

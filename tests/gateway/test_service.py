@@ -7,6 +7,7 @@ import asyncio
 import orjson
 
 from gateway.service import GatewayService
+from gateway.settings import GatewaySettings
 from services.runtime.bus import MemoryBus, MemoryNetwork
 from shared.contracts import Reject, RssiReport, decode
 from shared.keys import SiteKeys, parse_meas, shard_of
@@ -33,7 +34,7 @@ def test_routes_accepted_reports_and_publishes_refusals(site: Site) -> None:
         net = MemoryNetwork()
         field, gw_bus, watcher = MemoryBus(net), MemoryBus(net), MemoryBus(net)
         keys = SiteKeys(site.id)
-        gw = GatewayService(site, gw_bus, shards=3, clock_ms=lambda: NOW)
+        gw = GatewayService(site, gw_bus, GatewaySettings(shards=3), clock_ms=lambda: NOW)
         meas = watcher.subscribe(keys.measurements())
         rejects = watcher.subscribe(keys.rejects())
         task = asyncio.create_task(gw.run())

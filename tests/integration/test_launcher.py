@@ -58,7 +58,9 @@ def test_platform_runs_every_service_and_stops_cleanly(tmp_path: Path) -> None:
     stats = [ln for ln in lines if '"final stats"' in ln]
     assert any(ln.startswith("tracking-0") and '"estimates"' in ln for ln in stats), stats
     assert any(ln.startswith("gateway") and '"accepted_rssi"' in ln for ln in stats), stats
-    assert sum('"stopped"' in ln or "router stopped" in ln for ln in lines) == 5
+    # every process but the router stops through the service runner, which says so
+    assert sum('"stopped"' in ln or "router stopped" in ln for ln in lines) == 6
+    assert any(ln.startswith("api") and '"final stats"' in ln for ln in lines)
     assert any(ln.startswith("api") and '"api stopped"' in ln for ln in lines)
     assert any(ln.startswith("parking") and '"changes"' in ln for ln in stats), stats
 

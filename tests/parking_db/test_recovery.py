@@ -18,6 +18,7 @@ from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session
 
 from gateway.service import GatewayService
+from gateway.settings import GatewaySettings
 from services.parking.models import OccupancyEventRow, SpotRow
 from services.parking.occupancy import OccupancyBook
 from services.parking.service import ParkingService
@@ -77,7 +78,9 @@ def test_a_restarted_parking_service_recovers_what_it_missed(engine: Engine) -> 
     async def scenario() -> None:
         net = MemoryNetwork()
         field, gw_bus, park_bus = MemoryBus(net), MemoryBus(net), MemoryBus(net)
-        gateway = GatewayService(SITE, gw_bus, clock_ms=lambda: NOW + 500, heartbeat_ms=50)
+        gateway = GatewayService(
+            SITE, gw_bus, GatewaySettings(heartbeat_ms=50), clock_ms=lambda: NOW + 500
+        )
         gw_task = asyncio.create_task(gateway.run())
         parking = ParkingService(SITE, park_bus, engine, clock_ms=lambda: NOW + 10**6)
         p_task = asyncio.create_task(parking.run())
@@ -121,7 +124,9 @@ def test_entries_lost_on_the_link_are_recovered_by_the_running_service(engine: E
     async def scenario() -> None:
         net = MemoryNetwork()
         field, gw_bus, park_bus = MemoryBus(net), MemoryBus(net), MemoryBus(net)
-        gateway = GatewayService(SITE, gw_bus, clock_ms=lambda: NOW + 500, heartbeat_ms=50)
+        gateway = GatewayService(
+            SITE, gw_bus, GatewaySettings(heartbeat_ms=50), clock_ms=lambda: NOW + 500
+        )
         real_publish = gw_bus.publish
         dropped = 0
 
