@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, NoReturn
 
 import typer
 from rich.console import Console
@@ -212,6 +212,19 @@ def _settings(cls: Any, **given: Any) -> Any:
         raise typer.Exit(2) from exc
 
 
+def _run_service(name: str, settings: Any, build: Any, connect: list[str] | None) -> NoReturn:
+    """Run a service on the runner with its settings; exit with its status."""
+    from services.runtime.service import run_service
+
+    code = run_service(
+        name,
+        settings,
+        lambda site, bus: build(site, bus, settings),
+        bus_settings=_bus_settings(connect),
+    )
+    raise typer.Exit(code)
+
+
 ServiceSiteArg = Annotated[
     str | None,
     typer.Argument(help="Site file or shipped site id (else the service's SITE setting)"),
@@ -238,22 +251,10 @@ def gateway(
     (settings: PARKWISE_GATEWAY_*)."""
     from gateway.service import GatewayService
     from gateway.settings import GatewaySettings
-    from services.runtime.service import run_service
 
-    settings = _settings(
-        GatewaySettings,
-        site=site,
-        shards=shards,
-        instance=instance,
-        journal_capacity=journal_capacity,
-    )
-    code = run_service(
-        "gateway",
-        settings,
-        lambda s, bus: GatewayService(s, bus, settings),
-        bus_settings=_bus_settings(connect),
-    )
-    raise typer.Exit(code)
+    given = {"site": site, "shards": shards, "instance": instance}
+    settings = _settings(GatewaySettings, **given, journal_capacity=journal_capacity)
+    _run_service("gateway", settings, GatewayService, connect)
 
 
 @app.command()
@@ -305,7 +306,6 @@ def tracking(
 ) -> None:
     """A tracking instance: one tracker per vehicle of the shards it owns
     (settings: PARKWISE_TRACKING_*)."""
-    from services.runtime.service import run_service
     from services.tracking.service import TrackingService
     from services.tracking.settings import TrackingSettings
 
@@ -322,13 +322,7 @@ def tracking(
         snapshot_ms=snapshot_ms,
         settle_ms=settle_ms,
     )
-    code = run_service(
-        "tracking",
-        settings,
-        lambda s, bus: TrackingService.from_settings(s, bus, settings),
-        bus_settings=_bus_settings(connect),
-    )
-    raise typer.Exit(code)
+    _run_service("tracking", settings, TrackingService.from_settings, connect)
 
 
 def _engine(database_url: str) -> Any:
@@ -360,18 +354,15 @@ def parking(
     from services.parking.service import ParkingService
     from services.parking.settings import ParkingSettings
     from services.parking.store import migrate
-    from services.runtime.service import run_service
 
     settings = _settings(ParkingSettings, site=site, database_url=database_url)
     engine = _engine(settings.database_url)
     migrate(engine)
-    code = run_service(
-        "parking",
-        settings,
-        lambda s, bus: ParkingService.from_settings(s, bus, engine, settings),
-        bus_settings=_bus_settings(connect),
-    )
-    raise typer.Exit(code)
+
+    def build(s: Site, bus: Any, settings: ParkingSettings) -> ParkingService:
+        return ParkingService.from_settings(s, bus, engine, settings)
+
+    _run_service("parking", settings, build, connect)
 
 
 @app.command("db-migrate")
@@ -462,16 +453,9 @@ def api(
     """The public API: REST, WebSocket, NGSI-LD and DATEX II (settings: PARKWISE_API_*)."""
     from services.api.service import ApiService
     from services.api.settings import ApiSettings
-    from services.runtime.service import run_service
 
     settings = _settings(ApiSettings, site=site, host=host, port=port, instance=instance)
-    code = run_service(
-        "api",
-        settings,
-        lambda s, bus: ApiService(s, bus, settings),
-        bus_settings=_bus_settings(connect),
-    )
-    raise typer.Exit(code)
+    _run_service("api", settings, ApiService, connect)
 
 
 @app.command()

@@ -12,17 +12,40 @@ with every offending field named (``SettingsError``).
 
 from __future__ import annotations
 
-from typing import Any, Literal, TypeVar
+import json
+from typing import Annotated, Any, Literal, TypeVar
 
-from pydantic import Field, ValidationError, field_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import BeforeValidator, Field, ValidationError, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from shared.keys import KeySpaceError, check_chunk
 
-__all__ = ["LogLevel", "ServiceSettings", "SettingsError", "load_settings"]
+__all__ = [
+    "IntList",
+    "LogLevel",
+    "ServiceSettings",
+    "SettingsError",
+    "StrList",
+    "load_settings",
+    "split_list",
+]
+
+S = TypeVar("S", bound="ServiceSettings")
+
+
+def split_list(value: object) -> object:
+    """A list as the environment gives it: JSON (``["a", "b"]``) or comma-separated (``a,b``)."""
+    if isinstance(value, str):
+        text = value.strip()
+        if text.startswith("["):
+            return json.loads(text)
+        return [part.strip() for part in text.split(",") if part.strip()]
+    return value
+
 
 LogLevel = Literal["DEBUG", "INFO", "WARNING", "ERROR"]
-S = TypeVar("S", bound="ServiceSettings")
+StrList = Annotated[list[str], NoDecode, BeforeValidator(split_list)]
+IntList = Annotated[list[int], NoDecode, BeforeValidator(split_list)]
 
 
 class SettingsError(ValueError):

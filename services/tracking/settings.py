@@ -3,14 +3,13 @@ or comma-separated, e.g. ``PARKWISE_TRACKING_SHARD=0,1``)."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Any
 
-from pydantic import Field, field_validator, model_validator
-from pydantic_settings import NoDecode, SettingsConfigDict
+from pydantic import Field, model_validator
+from pydantic_settings import SettingsConfigDict
 
-from services.runtime.settings import ServiceSettings
+from services.runtime.settings import IntList, ServiceSettings, split_list
 
 __all__ = ["TrackingSettings"]
 
@@ -25,7 +24,7 @@ class TrackingSettings(ServiceSettings):
         description="This instance's name (its health token and stats); tracking-<shards>"
         " when not given",
     )
-    shard: Annotated[list[int], NoDecode] = Field(
+    shard: IntList = Field(
         default_factory=lambda: [0], description="The shard(s) this instance wants to own"
     )
     shards: int = Field(default=1, ge=1, le=4096, description="Total number of shards")
@@ -50,20 +49,10 @@ class TrackingSettings(ServiceSettings):
     @classmethod
     def _default_instance(cls, data: Any) -> Any:
         if isinstance(data, dict) and data.get("instance") is None and "shard" in data:
-            shard = cls._split(data["shard"])
+            shard = split_list(data["shard"])
             if isinstance(shard, list):
                 data = {**data, "instance": "tracking-" + "-".join(map(str, shard))}
         return data
-
-    @field_validator("shard", mode="before")
-    @classmethod
-    def _split(cls, value: object) -> object:
-        if isinstance(value, str):
-            text = value.strip()
-            if text.startswith("["):
-                return json.loads(text)
-            return [int(part) for part in text.split(",") if part.strip()]
-        return value
 
     @model_validator(mode="after")
     def _check(self) -> TrackingSettings:

@@ -44,10 +44,12 @@ from __future__ import annotations
 import json
 import re
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Any, Literal
 
 from pydantic import Field, SecretStr, field_validator, model_validator
-from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from services.runtime.settings import StrList
 
 from .base import BusConfigError
 
@@ -55,7 +57,6 @@ __all__ = ["BusSettings", "Mode"]
 
 Mode = Literal["client", "peer", "router"]
 _ENDPOINT = re.compile(r"[a-z][a-z0-9+-]*/\S+")
-Endpoints = Annotated[list[str], NoDecode]
 
 
 class BusSettings(BaseSettings):
@@ -64,8 +65,8 @@ class BusSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="PARKWISE_BUS_", extra="forbid", frozen=True)
 
     mode: Mode = "client"
-    connect: Endpoints = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
-    listen: Endpoints = Field(default_factory=list)
+    connect: StrList = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    listen: StrList = Field(default_factory=list)
     multicast_scouting: bool = False
     user: str | None = None
     password: SecretStr | None = None
@@ -79,16 +80,6 @@ class BusSettings(BaseSettings):
     query_timeout_s: float = Field(default=3.0, gt=0, le=3600)
     queue_size: int = Field(default=1024, ge=1, le=10_000_000)
     max_publishers: int = Field(default=8192, ge=1, le=1_000_000)
-
-    @field_validator("connect", "listen", mode="before")
-    @classmethod
-    def _split_endpoints(cls, value: object) -> object:
-        if isinstance(value, str):
-            text = value.strip()
-            if text.startswith("["):
-                return json.loads(text)
-            return [part.strip() for part in text.split(",") if part.strip()]
-        return value
 
     @field_validator("connect", "listen")
     @classmethod
