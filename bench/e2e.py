@@ -34,9 +34,11 @@ from rich.table import Table
 
 from bench import cpu
 from bench.api import _pct, bench_platform
+from services.console import phase
 from services.launcher import ServiceSpec
 from services.runtime.bus import BusError, BusSettings
 from services.runtime.bus.zenoh_bus import ZenohBus
+from services.runtime.clock import wall_ms
 from shared.keys import SiteKeys
 from shared.site import Site, load_site
 
@@ -165,7 +167,7 @@ async def _bench(
                 "v": 1,
                 "sensor": sensor,
                 "seq": seq[sensor],
-                "ts_ms": time.time_ns() // 1_000_000,
+                "ts_ms": wall_ms(),
                 "occupied": occupied[sensor],
                 "battery_v": 3.0,
             }
@@ -179,22 +181,24 @@ async def _bench(
         cpu_before = cpu.snapshot()
         start = time.monotonic()
         changes_per_s = len(sensors) / 300.0
-        for k, second in enumerate(schedule):
-            n = len(second)
-            for i, payload in enumerate(second):
-                at = start + k + i / n
-                delay = at - time.monotonic()
-                if delay > 0:
-                    await asyncio.sleep(delay)
-                else:
-                    late_s = max(late_s, -delay)
-                payload["ts_ms"] = time.time_ns() // 1_000_000
-                await bus.publish(keys.rssi_report(payload["station"]), orjson.dumps(payload))
-                sent_rssi += 1
-            for _ in range(rng.poisson(changes_per_s)):
-                sensor = sensors[int(rng.integers(len(sensors)))]
-                occupied[sensor] = not occupied[sensor]
-                await spot(sensor)
+        with phase("feeding the platform, seconds", total=len(schedule)) as advance:
+            for k, second in enumerate(schedule):
+                n = len(second)
+                for i, payload in enumerate(second):
+                    at = start + k + i / n
+                    delay = at - time.monotonic()
+                    if delay > 0:
+                        await asyncio.sleep(delay)
+                    else:
+                        late_s = max(late_s, -delay)
+                    payload["ts_ms"] = wall_ms()
+                    await bus.publish(keys.rssi_report(payload["station"]), orjson.dumps(payload))
+                    sent_rssi += 1
+                advance()
+                for _ in range(rng.poisson(changes_per_s)):
+                    sensor = sensors[int(rng.integers(len(sensors)))]
+                    occupied[sensor] = not occupied[sensor]
+                    await spot(sensor)
         feed_s = time.monotonic() - start
         cpu_feed = cpu.diff(cpu_before, cpu.snapshot())
         # the tail: until every stage has caught up (or two minutes); a saturated platform

@@ -28,8 +28,10 @@ from rich.console import Console
 from rich.table import Table
 
 from bench import cpu
+from services.console import phase
 from services.runtime.bus import BusSettings
 from services.runtime.bus.zenoh_bus import ZenohBus
+from services.runtime.clock import wall_ms
 from shared.keys import SiteKeys
 
 __all__ = ["run"]
@@ -141,11 +143,11 @@ def run(reports: int = 20_000, rounds: int = 3, console: Console | None = None) 
     results: dict[str, list[tuple[float, int, float]]] = {name: [] for name in relays}
     try:
         time.sleep(1.0)
-        for _ in range(rounds):
-            for name, args in relays.items():
+        with phase("alternating rounds, relay and gateway", total=rounds * len(relays)) as step:
+            for name, args in [(n, a) for _ in range(rounds) for n, a in relays.items()]:
                 proc = _start(args, env)
                 try:
-                    payloads = _payloads(reports, time.time_ns() // 1_000_000)
+                    payloads = _payloads(reports, wall_ms())
                     results[name].append(
                         asyncio.run(_measure(endpoint, payloads, timeout_s=120, relay_pid=proc.pid))
                     )
@@ -155,6 +157,7 @@ def run(reports: int = 20_000, rounds: int = 3, console: Console | None = None) 
                         proc.wait(timeout=10)
                     except subprocess.TimeoutExpired:
                         proc.kill()
+                step(description=f"alternating rounds: {name} done")
     finally:
         router.send_signal(signal.SIGTERM)
         router.wait(timeout=10)

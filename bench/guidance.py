@@ -28,6 +28,7 @@ from rich.console import Console
 from rich.table import Table
 
 from field.grid import generate_grid_for_spots
+from services.console import phase
 from services.parking.guidance import GuidanceConfig, GuidanceEngine, RoadGraph
 from services.parking.occupancy import OccupancyBook
 from services.parking.zones import ZoneCounter
@@ -118,35 +119,39 @@ def run(
     upd: list[float] = []
     answered = 0
     dist: list[float] = []
-    for q in range(total):
-        now += interval_ms
-        # churn: one departure and one arrival, through book, counter and engine
-        t = time.perf_counter()
-        for pool, other, occ in ((occ_idx, free_idx, False), (free_idx, occ_idx, True)):
-            if not pool:
+    with phase("guidance queries", total=total) as advance:
+        for q in range(total):
+            advance()
+            now += interval_ms
+            # churn: one departure and one arrival, through book, counter and engine
+            t = time.perf_counter()
+            for pool, other, occ in ((occ_idx, free_idx, False), (free_idx, occ_idx, True)):
+                if not pool:
+                    continue
+                k = int(rng.integers(len(pool)))
+                i = pool[k]
+                pool[k] = pool[-1]
+                pool.pop()
+                other.append(i)
+                seq[i] += 1
+                rep = OccupancyReport(
+                    sensor=site.sensors[i].id, seq=seq[i], ts_ms=now, occupied=occ
+                )
+                for c in book.apply(rep, now).changes:
+                    counter.apply(c)
+                    engine.apply(c)
+            upd.append(time.perf_counter() - t)
+            vehicle = f"car-{q % vehicles}"
+            x, y = float(pos[q, 0]), float(pos[q, 1])
+            t = time.perf_counter()
+            g = engine.guide(vehicle, x, y, heading[q], now)
+            dt = time.perf_counter() - t
+            if q < warmup:
                 continue
-            k = int(rng.integers(len(pool)))
-            i = pool[k]
-            pool[k] = pool[-1]
-            pool.pop()
-            other.append(i)
-            seq[i] += 1
-            rep = OccupancyReport(sensor=site.sensors[i].id, seq=seq[i], ts_ms=now, occupied=occ)
-            for c in book.apply(rep, now).changes:
-                counter.apply(c)
-                engine.apply(c)
-        upd.append(time.perf_counter() - t)
-        vehicle = f"car-{q % vehicles}"
-        x, y = float(pos[q, 0]), float(pos[q, 1])
-        t = time.perf_counter()
-        g = engine.guide(vehicle, x, y, heading[q], now)
-        dt = time.perf_counter() - t
-        if q < warmup:
-            continue
-        lat.append(dt)
-        if g is not None:
-            answered += 1
-            dist.append(g.distance_m)
+            lat.append(dt)
+            if g is not None:
+                answered += 1
+                dist.append(g.distance_m)
     upd = upd[warmup:]
 
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0

@@ -70,6 +70,7 @@ from rich.table import Table
 
 from gateway.journal import report_bytes
 from gateway.validation import GatewayLimits, Reason
+from services.console import phase
 from services.runtime.bus import BusSettings, Sample, Subscription
 from services.runtime.clock import wall_ms
 from shared.contracts import (
@@ -1331,30 +1332,33 @@ async def _storm(
 
         t0 = time.perf_counter()
         died = False
-        for n, (at, what, idx) in enumerate(events):
-            ahead = at - (time.perf_counter() - t0)
-            if ahead > 0.002:
-                await asyncio.sleep(ahead)
-            elif n % 64 == 0:
-                await asyncio.sleep(0)
-            if n % 512 == 0 and gateway.poll() is not None:
-                died = True
-                break
-            now = wall_ms()
-            if what == VALID:
-                send_valid(traffic.next(now))
-            elif what == EDGE:
-                send_valid(edges[idx](now))
-            elif what == BADKEY:
-                bk = gen.keys[idx]
-                put(bk.key, bk.payload)
-                sent_keys.append(bk)
-            else:
-                item = gen.bad[idx]
-                if item.derive:
-                    item = derive(item, traffic.base(item.kind), rng)
-                put(field_key(item.kind, item.source), item.payload)
-                sent_bad.append(item)
+        with phase("storm: bad messages in valid traffic", total=len(events)) as advance:
+            for n, (at, what, idx) in enumerate(events):
+                ahead = at - (time.perf_counter() - t0)
+                if ahead > 0.002:
+                    await asyncio.sleep(ahead)
+                elif n % 64 == 0:
+                    await asyncio.sleep(0)
+                if n % 512 == 0:
+                    advance(completed=n)
+                if n % 512 == 0 and gateway.poll() is not None:
+                    died = True
+                    break
+                now = wall_ms()
+                if what == VALID:
+                    send_valid(traffic.next(now))
+                elif what == EDGE:
+                    send_valid(edges[idx](now))
+                elif what == BADKEY:
+                    bk = gen.keys[idx]
+                    put(bk.key, bk.payload)
+                    sent_keys.append(bk)
+                else:
+                    item = gen.bad[idx]
+                    if item.derive:
+                        item = derive(item, traffic.base(item.kind), rng)
+                    put(field_key(item.kind, item.source), item.payload)
+                    sent_bad.append(item)
         storm = time.perf_counter() - t0
 
         # settle: until everything is back, or nothing more comes for settle_s

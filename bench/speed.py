@@ -23,6 +23,7 @@ import numpy.typing as npt
 from rich.console import Console
 from rich.table import Table
 
+from services.console import phase
 from services.tracking.filters.imm import BatchedIMM
 from services.tracking.filters.models import IMMParams, ct_transition_batch
 from services.tracking.filters.reference import ReferenceBank
@@ -172,27 +173,29 @@ def run(
     rows: list[tuple[int, float, float, float, float, int, float]] = []
     max_dx = 0.0
     max_dstate = 0.0
-    for n in sizes:
-        ref_steps = max(1, min(reference_max_steps, reference_budget // n))
-        sc = make_turning_scenario(n, max(steps, ref_steps), seed=seed + n)
-        t_b = _time_batched(params, sc, steps, repeats)
-        t_g = _time_batched(params, sc, steps, repeats, scattered=True)
-        t_r, x_ref = _time_reference(params, sc, ref_steps)
-        x_b = _batched_states(params, sc, ref_steps)
-        dx = float(np.max(np.abs(x_b[:, [0, 2]] - x_ref[:, [0, 2]])))
-        max_dx = max(max_dx, dx)
-        max_dstate = max(max_dstate, float(np.max(np.abs(x_b - x_ref))))
-        us_b = t_b / n * 1e6
-        us_g = t_g / n * 1e6
-        us_r = t_r / n * 1e6
-        ratio = us_r / us_b
-        rows.append((n, us_r, us_b, us_g, ratio, ref_steps, dx))
-        out[f"batched_us_per_step_{n}"] = us_b
-        out[f"batched_scattered_us_per_step_{n}"] = us_g
-        out[f"reference_us_per_step_{n}"] = us_r
-        out[f"ratio_{n}"] = ratio
-        out[f"reference_steps_{n}"] = float(ref_steps)
-        out[f"max_abs_dx_m_{n}"] = dx
+    with phase("IMM engine and filterpy reference, by N", total=len(sizes)) as advance:
+        for n in sizes:
+            ref_steps = max(1, min(reference_max_steps, reference_budget // n))
+            sc = make_turning_scenario(n, max(steps, ref_steps), seed=seed + n)
+            t_b = _time_batched(params, sc, steps, repeats)
+            t_g = _time_batched(params, sc, steps, repeats, scattered=True)
+            t_r, x_ref = _time_reference(params, sc, ref_steps)
+            x_b = _batched_states(params, sc, ref_steps)
+            dx = float(np.max(np.abs(x_b[:, [0, 2]] - x_ref[:, [0, 2]])))
+            max_dx = max(max_dx, dx)
+            max_dstate = max(max_dstate, float(np.max(np.abs(x_b - x_ref))))
+            us_b = t_b / n * 1e6
+            us_g = t_g / n * 1e6
+            us_r = t_r / n * 1e6
+            ratio = us_r / us_b
+            rows.append((n, us_r, us_b, us_g, ratio, ref_steps, dx))
+            out[f"batched_us_per_step_{n}"] = us_b
+            out[f"batched_scattered_us_per_step_{n}"] = us_g
+            out[f"reference_us_per_step_{n}"] = us_r
+            out[f"ratio_{n}"] = ratio
+            out[f"reference_steps_{n}"] = float(ref_steps)
+            out[f"max_abs_dx_m_{n}"] = dx
+            advance()
     head = 10000 if 10000 in sizes else max(sizes)
     out["us_per_step_10000"] = out[f"batched_us_per_step_{head}"]
     out["ratio_vs_filterpy_10000"] = out[f"ratio_{head}"]

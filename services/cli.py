@@ -50,19 +50,15 @@ def simulate(
     seed: Annotated[int, typer.Option(help="Random seed")] = 0,
 ) -> None:
     """Simulate vehicles on a site: RSSI reports in the wire format plus ground truth."""
-    from rich.progress import Progress
-
     from field.simulator.trace import simulate_to_trace
+    from services.console import phase
 
     path = resolve_site_path(site)
     open_site(site)
-    with Progress(console=err, transient=True) as progress:
-        task = progress.add_task("simulating", total=duration)
-
-        def advance(t_s: float) -> None:
-            progress.update(task, completed=t_s)
-
-        summary = simulate_to_trace(path, vehicles, duration, seed, out, progress_callback=advance)
+    with phase("simulating, scenario seconds", total=duration) as advance:
+        summary = simulate_to_trace(
+            path, vehicles, duration, seed, out, progress_callback=lambda t: advance(completed=t)
+        )
     err.print(f"wrote {out}: " + ", ".join(f"{k} {v}" for k, v in summary.items()))
 
 

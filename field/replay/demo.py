@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import heapq
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -38,6 +38,7 @@ from field.simulator.scenario import (
     simulate_json,
 )
 from field.simulator.trace import make_header, write_trace
+from services.console import phase
 from shared.site import Site, load_site
 
 __all__ = [
@@ -135,8 +136,10 @@ def write_demo_trace(
     duration_s: float,
     seed: int,
     mean_dwell_s: float = 300.0,
+    progress: Callable[[float], None] | None = None,
 ) -> dict[str, Any]:
-    """Simulate vehicles and spot sensors on a site into a trace; its counts."""
+    """Simulate vehicles and spot sensors on a site into a trace; its counts.
+    ``progress(s)`` is told the scenario seconds written so far, now and then."""
     site = load_site(site_path)
     scenario = random_scenario(site, vehicles, duration_s, seed, start_ms=DEFAULT_START_MS)
     header = make_header(
@@ -168,8 +171,12 @@ def write_demo_trace(
     )
 
     def counted() -> Iterator[tuple[int, str, bytes]]:
-        for t_ms, kind, payload in traffic:
+        told_ms = 0
+        for t_ms, kind, payload in traffic:  # t_ms: from the start of the scenario
             counts[kind] += 1
+            if progress is not None and t_ms - told_ms >= 1000:
+                told_ms = t_ms
+                progress(t_ms / 1000)
             yield t_ms, kind, payload
 
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -196,14 +203,16 @@ def ensure_demo_traces(
         if demo.grid_spots is not None and (force or not site_path.exists()):
             write_site(generate_grid_for_spots(demo.grid_spots, seed=0), site_path)
         if force or not out.exists():
-            write_demo_trace(
-                site_path,
-                out,
-                vehicles=demo.vehicles,
-                duration_s=demo.duration_s,
-                seed=demo.seed,
-                mean_dwell_s=demo.mean_dwell_s,
-            )
+            with phase(f"demo trace {demo.name}", total=demo.duration_s) as advance:
+                write_demo_trace(
+                    site_path,
+                    out,
+                    vehicles=demo.vehicles,
+                    duration_s=demo.duration_s,
+                    seed=demo.seed,
+                    mean_dwell_s=demo.mean_dwell_s,
+                    progress=lambda t_s: advance(completed=t_s),
+                )
         written[demo.name] = out
     return written
 
