@@ -69,7 +69,6 @@ __all__ = [
     "parse_panel",
     "parse_reject",
     "parse_rssi_report",
-    "parse_selector",
     "parse_sim_truth",
     "parse_spot",
     "parse_state_query",
@@ -329,19 +328,6 @@ def selector(key_expr: str, params: Mapping[str, str | int | float]) -> str:
             raise KeySpaceError(f"parameter {name!r} value {text!r} contains {sorted(bad)}")
         parts.append(f"{name}={text}")
     return key_expr if not parts else f"{key_expr}?{';'.join(parts)}"
-
-
-def parse_selector(text: str) -> tuple[str, dict[str, str]]:
-    """Split a selector into its key expression and parameters (Zenoh's ``;``/``=`` rules)."""
-    key_expr, sep, query = text.partition("?")
-    params: dict[str, str] = {}
-    if sep:
-        for item in query.split(";"):
-            if not item:
-                continue
-            name, _, value = item.partition("=")
-            params.setdefault(name, value)
-    return key_expr, params
 
 
 # --- parsers ----------------------------------------------------------------------------

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from services.runtime.bus.base import check_key, check_key_expr, intersects
+from services.runtime.bus.base import check_key, check_key_expr, intersects, parse_selector
 from shared import keys
 from shared.keys import KeySpaceError, SiteKeys, shard_of
 
@@ -232,13 +232,13 @@ def test_shard_count_must_be_a_positive_int(n_shards: object) -> None:
 def test_selector_builds_and_parses_parameters() -> None:
     sel = keys.selector(SITE.guidance(), {"vehicle": "car-17", "x_m": 12.5, "k": 3})
     assert sel == "parkwise/uab-campus/query/guidance?vehicle=car-17;x_m=12.5;k=3"
-    assert keys.parse_selector(sel) == (
+    assert parse_selector(sel) == (
         SITE.guidance(),
         {"vehicle": "car-17", "x_m": "12.5", "k": "3"},
     )
     assert keys.selector(SITE.guidance(), {}) == SITE.guidance()
-    assert keys.parse_selector("a/b") == ("a/b", {})
-    assert keys.parse_selector("a/b?flag;x=1;x=2") == ("a/b", {"flag": "", "x": "1"})
+    assert parse_selector("a/b") == ("a/b", {})
+    assert parse_selector("a/b?flag;x=1;x=2") == ("a/b", {"flag": "", "x": "1"})
 
 
 @pytest.mark.parametrize(
@@ -256,7 +256,7 @@ def test_selector_refuses_bad_parameters(params: dict[str, object]) -> None:
     )
 )
 def test_selector_round_trip(params: dict[str, str]) -> None:
-    key, parsed = keys.parse_selector(keys.selector(SITE.guidance(), params))
+    key, parsed = parse_selector(keys.selector(SITE.guidance(), params))
     assert key == SITE.guidance()
     assert parsed == params
 

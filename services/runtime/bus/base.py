@@ -86,6 +86,7 @@ __all__ = [
     "check_key",
     "check_key_expr",
     "intersects",
+    "parse_selector",
     "poll_until",
 ]
 
@@ -439,6 +440,22 @@ class Token(_Declaration):
 
 class Queryable(_Declaration):
     """A declared queryable: answers queries until closed."""
+
+
+# --- selectors ---------------------------------------------------------------------------
+
+
+def parse_selector(text: str) -> tuple[str, dict[str, str]]:
+    """Split a selector into its key expression and parameters (Zenoh's ``;``/``=`` rules)."""
+    key_expr, sep, query = text.partition("?")
+    params: dict[str, str] = {}
+    if sep:
+        for item in query.split(";"):
+            if not item:
+                continue
+            name, _, value = item.partition("=")
+            params.setdefault(name, value)
+    return key_expr, params
 
 
 # --- the protocol -------------------------------------------------------------------------

@@ -27,8 +27,6 @@ from dataclasses import dataclass
 from types import TracebackType
 from typing import Self
 
-from shared.keys import parse_selector
-
 from .base import (
     BusClosed,
     LivelinessEvent,
@@ -44,6 +42,7 @@ from .base import (
     check_key,
     check_key_expr,
     intersects,
+    parse_selector,
     poll_until,
 )
 

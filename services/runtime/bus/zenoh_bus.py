@@ -64,8 +64,6 @@ from typing import Any, Self
 
 import zenoh
 
-from shared.keys import parse_selector
-
 from .base import (
     BusClosed,
     BusConnectError,
@@ -82,6 +80,7 @@ from .base import (
     answer,
     check_key,
     check_key_expr,
+    parse_selector,
     poll_until,
 )
 from .settings import BusSettings
