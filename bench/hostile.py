@@ -50,9 +50,6 @@ import math
 import os
 import random
 import re
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -68,6 +65,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from bench.procs import ServiceProcess, start_router
 from gateway.journal import report_bytes
 from gateway.validation import GatewayLimits, Reason
 from services.console import phase
@@ -1204,36 +1202,6 @@ def generate(
 # --- processes ----------------------------------------------------------------------------
 
 
-def _free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
-
-
-def _wait_port(endpoint: str, timeout_s: float) -> None:
-    host, port = endpoint.removeprefix("tcp/").split(":")
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            socket.create_connection((host, int(port)), timeout=0.2).close()
-            return
-        except OSError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.05)
-
-
-def _stop(proc: subprocess.Popen[bytes], timeout_s: float = 15.0) -> int:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-    try:
-        return proc.wait(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-        return -9
-
-
 def _final_stats(log: Path) -> dict[str, int]:
     """The gateway's counters, from the ``final stats`` line of its JSON log."""
     stats: dict[str, int] = {}
@@ -1277,7 +1245,7 @@ async def _storm(
     rng: random.Random,
     rate_hz: float,
     bad_rate_hz: float,
-    gateway: subprocess.Popen[bytes],
+    gateway: ServiceProcess,
     settle_s: float,
 ) -> _Outcome:
     import zenoh
@@ -1341,7 +1309,7 @@ async def _storm(
                     await asyncio.sleep(0)
                 if n % 512 == 0:
                     advance(completed=n)
-                if n % 512 == 0 and gateway.poll() is not None:
+                if n % 512 == 0 and not gateway.running:
                     died = True
                     break
                 now = wall_ms()
@@ -1379,7 +1347,7 @@ async def _storm(
 
         # after the storm: a fresh valid report of each kind still goes through
         accepts_after = False
-        if gateway.poll() is None:
+        if gateway.running:
             probe = [traffic.rssi(wall_ms()), traffic.occupancy(wall_ms())]
             before = meas.received + occs.received
             for acc in probe:
@@ -1411,7 +1379,7 @@ async def _storm(
             outputs,
             dropped,
             accepts_after,
-            died or gateway.poll() is not None,
+            died or not gateway.running,
             storm,
         )
     finally:
@@ -1511,47 +1479,25 @@ def run_hostile(
     gen = generate(n_bad, seed, now_ms, sensors, include_odd_sources=include_odd_sources)
     rng = random.Random(seed + 1)
     traffic = ValidTraffic(sensors, random.Random(seed + 2))
-    endpoint = _free_endpoint()
-    env = {**os.environ, "PARKWISE_BUS_CONNECT": f'["{endpoint}"]'}
-    env.pop("PARKWISE_BUS_LISTEN", None)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PARKWISE_BUS_")}
     with tempfile.TemporaryDirectory(prefix="parkwise-hostile-") as tmp:
         logs = Path(tmp)
-        procs: list[subprocess.Popen[bytes]] = []
-
-        def start(name: str, args: list[str]) -> subprocess.Popen[bytes]:
-            with (logs / f"{name}.log").open("wb") as log:
-                proc = subprocess.Popen(
-                    [sys.executable, *args], env=env, stdout=log, stderr=log, cwd=ROOT
-                )
-            procs.append(proc)
-            return proc
-
+        router, endpoint = start_router(logs, env=env, timeout_s=15)
+        gateway = ServiceProcess(
+            "gateway",
+            ["gateway", SITE_ID, "--shards", str(SHARDS), "--connect", endpoint],
+            logs,
+            env,
+        )
         try:
-            router = start("router", ["-m", "services.runtime.bus.router", "--listen", endpoint])
-            _wait_port(endpoint, 15)
-            gateway = start(
-                "gateway",
-                [
-                    "-m",
-                    "services.cli",
-                    "gateway",
-                    SITE_ID,
-                    "--shards",
-                    str(SHARDS),
-                    "--connect",
-                    endpoint,
-                ],
-            )
             out = asyncio.run(
                 _storm(endpoint, gen, traffic, rng, rate_hz, bad_rate_hz, gateway, settle_s)
             )
-            alive_after = gateway.poll() is None
-            exit_code = _stop(gateway)
-            _stop(router)
+            alive_after = gateway.running
+            exit_code = gateway.stop(15)
         finally:
-            for p in procs:
-                if p.poll() is None:
-                    _stop(p)
+            gateway.stop(15)
+            router.stop(15)
         stats = _final_stats(logs / "gateway.log")
         log_tail = (logs / "gateway.log").read_bytes()[-3000:].decode("utf-8", "replace")
     tally = _tally(out)
