@@ -41,7 +41,7 @@ __all__ = ["DEFAULT_LISTEN", "main", "run_router"]
 logger = logging.getLogger(__name__)
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
-_STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
 
 
 def run_router(
@@ -63,7 +63,7 @@ def run_router(
     )
     config = settings.to_zenoh_config()
     if stop is None:
-        signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+        signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
     try:
         session: Any = zenoh.open(config)
     except zenoh.ZError as exc:
@@ -73,13 +73,20 @@ def run_router(
         if on_ready is not None:
             on_ready(session)
         if stop is None:
-            received = signal.sigwait(_STOP_SIGNALS)
+            received = signal.sigwait(STOP_SIGNALS)
             logger.info("router stopping on %s", signal.Signals(received).name)
         else:
             stop.wait()
     finally:
         session.close()
     logger.info("router stopped")
+
+
+def start_logging(level: str) -> None:
+    """A router process's logs: Python's and Zenoh's own (``RUST_LOG``)."""
+    logging.basicConfig(level=level.upper(), format="%(asctime)s router %(levelname)s %(message)s")
+    init_log: Any = zenoh.try_init_log_from_env
+    init_log()
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -100,11 +107,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--auth-dictionary-file", type=Path, default=None)
     parser.add_argument("--log-level", default="INFO")
     args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=args.log_level.upper(), format="%(asctime)s router %(levelname)s %(message)s"
-    )
-    init_log: Any = zenoh.try_init_log_from_env
-    init_log()
+    start_logging(args.log_level)
     try:
         run_router(
             args.listen or [DEFAULT_LISTEN],

@@ -26,13 +26,14 @@ from typing import Any
 
 import zenoh
 
+from .router import STOP_SIGNALS, start_logging
+
 __all__ = ["DEFAULT_ROUTER_CONFIG", "RouterConfigError", "load_router_config", "main"]
 
 logger = logging.getLogger(__name__)
 
 DEFAULT_ROUTER_CONFIG = Path(__file__).resolve().parents[3] / "deploy" / "zenoh" / "router.json5"
 _DICTIONARY = "transport/auth/usrpwd/dictionary_file"
-_STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
 
 
 class RouterConfigError(ValueError):
@@ -97,11 +98,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--log-level", default="INFO")
     args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=args.log_level.upper(), format="%(asctime)s router %(levelname)s %(message)s"
-    )
-    init_log: Any = zenoh.try_init_log_from_env
-    init_log()
+    start_logging(args.log_level)
     try:
         config = load_router_config(
             args.config, listen=args.listen, dictionary_file=args.dictionary_file
@@ -109,7 +106,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except RouterConfigError as exc:
         logger.error("%s", exc)
         return 2
-    signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+    signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
     try:
         session: Any = zenoh.open(config)
     except zenoh.ZError as exc:
@@ -117,7 +114,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     try:
         logger.info("router %s listening with %s", session.zid(), args.config)
-        received = signal.sigwait(_STOP_SIGNALS)
+        received = signal.sigwait(STOP_SIGNALS)
         logger.info("router stopping on %s", signal.Signals(received).name)
     finally:
         session.close()
