@@ -40,35 +40,34 @@ import contextlib
 import logging
 import time
 from collections import Counter
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, replace
+from collections.abc import Awaitable, Callable, Sequence
+from dataclasses import replace
 from typing import TypeVar
 
 import orjson
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session
 
-from services.parking.guidance import GuidanceEngine, PanelBoard
+from services.parking.guidance import GuidanceEngine
 from services.parking.journal import Cursor, Decision, JournalFollower
-from services.parking.occupancy import OccupancyBook, SpotChange
+from services.parking.occupancy import OccupancyBook, SpotChange, SpotState
+from services.parking.panels import PanelBoard
+from services.parking.state import TOPICS, StateQuery, StateTopic
 from services.parking.store import (
     AuditRecord,
+    OccupancyWrite,
     SensorRecord,
     SpotEvent,
-    TrackPoint,
-    apply_events,
-    audit_records,
     load_site,
     prune_track_points,
     read_cursors,
     read_sensors,
     record_audit,
     spot_states,
-    track_history,
-    write_cursors,
-    write_sensors,
     write_track_points,
 )
+from services.parking.vehicles import VehicleBook
+from services.parking.views import panel_state, spot_state, zone_state
 from services.parking.writer import DbWriter
 from services.parking.zones import ZoneCounter
 from services.runtime.bus import Bus, BusError, Query, QueryRefused, Sample
@@ -78,39 +77,18 @@ from shared.contracts import (
     JournalHead,
     JournalPage,
     OccupancyEntry,
-    PanelState,
-    SpotState,
     TrackEstimate,
-    ZoneState,
-    confidence_radius_m,
     decode,
     encode,
 )
-from shared.keys import (
-    KeySpaceError,
-    SiteKeys,
-    check_chunk,
-    parse_alive,
-    parse_state_query,
-    selector,
-)
+from shared.keys import KeySpaceError, SiteKeys, parse_alive, parse_state_query, selector
 from shared.site import Site
 
-__all__ = ["STATE_TOPICS", "OccupancyWrite", "ParkingService"]
+__all__ = ["STATE_TOPICS", "ParkingService"]
 
 R = TypeVar("R")
 
-STATE_TOPICS = (
-    "zones",
-    "spots",
-    "panels",
-    "sensors",
-    "vehicles",
-    "history",
-    "audit",
-    "site",
-    "journal",
-)
+STATE_TOPICS = tuple(TOPICS)
 
 log = logging.getLogger("parkwise.parking")
 
@@ -124,35 +102,11 @@ def _tick_ms() -> int:
     return time.monotonic_ns() // 1_000_000
 
 
-@dataclass
-class OccupancyWrite:
-    """What a batch of journal entries leaves to write: the history rows, the sensors' last
-    reports and the cursors, in one transaction; later batches merge into it while it waits
-    (events appended, the newest record of each sensor and cursor kept)."""
-
-    site_id: str
-    events: list[SpotEvent]
-    sensors: dict[str, SensorRecord]
-    cursors: dict[str, Cursor]  # copies, as they were when the batch was applied
-    now_ms: int
-
-    def merge(self, later: object) -> bool:
-        if not isinstance(later, OccupancyWrite) or later.site_id != self.site_id:
-            return False
-        self.events.extend(later.events)
-        self.sensors.update(later.sensors)
-        self.cursors.update(later.cursors)
-        self.now_ms = later.now_ms
-        return True
-
-    def __call__(self, session: Session) -> None:
-        apply_events(session, self.site_id, self.events)
-        write_sensors(session, self.site_id, list(self.sensors.values()))
-        write_cursors(session, self.site_id, list(self.cursors.values()), self.now_ms)
-
-
 class ParkingService:
-    """Occupancy, zone counts, panels and guidance of one site, persisted."""
+    """Occupancy, zone counts, panels and guidance of one site, persisted.
+
+    Built without touching the database; ``start()`` loads the site into it and restores
+    what it holds (``run()`` starts it first if that was not done)."""
 
     def __init__(
         self,
@@ -174,14 +128,13 @@ class ParkingService:
         self.db = engine
         self.keys = SiteKeys(site.id)
         self.clock_ms = clock_ms
+        self.counters: Counter[str] = Counter()
         self.book = OccupancyBook.from_site(site)
         self.via: dict[str, str] = {}  # sensor -> the gateway of its last accepted report
         self.spot_ms: dict[str, int] = {}  # spot -> the time of its last change
         self._written: dict[str, Cursor] = {}  # the cursors last queued for the database
-        with Session(engine) as s, s.begin():
-            load_site(s, site, clock_ms())
-        cursors = self._restore()
-        self.follower = JournalFollower(cursors, grace_ms=journal_grace_ms)
+        self.journal_grace_ms = journal_grace_ms
+        self.follower = JournalFollower([], grace_ms=journal_grace_ms)
         self.journal_page = journal_page
         self.unreachable_after_ms = unreachable_after_ms
         self.live_gateways: set[str] = set()
@@ -192,19 +145,22 @@ class ParkingService:
         self.zones = ZoneCounter.from_book(self.book, site_id=site.id)
         self.guidance = GuidanceEngine.from_site(site, states=self.book.states())
         self.panels = PanelBoard.from_site(site)
-        self.vehicles: dict[str, tuple[int, bytes]] = {}  # vehicle -> (ts_ms, estimate)
-        self.history_interval_ms = history_interval_ms
+        self.vehicles = VehicleBook(
+            self.counters, interval_ms=history_interval_ms, max_age_ms=vehicle_max_age_ms
+        )
         self.history_retention_ms = history_retention_ms
         self.low_battery_v = low_battery_v
-        self.vehicle_max_age_ms = vehicle_max_age_ms
-        self._sampled_ms: dict[str, int] = {}
-        self._history: list[TrackPoint] = []
         self._pruned_ms = 0
-        self.counters: Counter[str] = Counter()
+        self.started = False
 
-    def _restore(self) -> list[Cursor]:
-        """The book, the sensors' gateways, the spots' change times and the journal cursors,
-        as the database has them; the cursors are returned."""
+    async def start(self) -> None:
+        """Load the site into the database and restore the book, the sensors' gateways, the
+        spots' change times and the journal cursors from it. It runs before anything is
+        served, on the event loop on purpose: nothing may be answered until it is done."""
+        if self.started:
+            return
+        with Session(self.db) as s, s.begin():
+            load_site(s, self.site, self.clock_ms())
         with Session(self.db) as s:
             sensors = [
                 r
@@ -217,7 +173,11 @@ class ParkingService:
         self.via = {r.record.sensor: r.via for r in sensors if r.via is not None}
         self.spot_ms = {spot: ms for spot, (_, ms) in stored.items() if ms > 0}
         self._written = {c.gateway: replace(c) for c in cursors}
-        return cursors
+        self.follower = JournalFollower(cursors, grace_ms=self.journal_grace_ms)
+        self.zones = ZoneCounter.from_book(self.book, site_id=self.site.id)
+        for spot, state in self.book.states().items():
+            self.guidance.set_free(spot, state == SpotState.FREE)
+        self.started = True
 
     # -- occupancy -------------------------------------------------------------------------
 
@@ -352,7 +312,7 @@ class ParkingService:
         if changes:
             await self._publish(changes)
 
-    async def _read(self, fn: Callable[[Session], R]) -> R:
+    async def read(self, fn: Callable[[Session], R]) -> R:
         """Run a read off the event loop."""
 
         def work() -> R:
@@ -367,66 +327,26 @@ class ParkingService:
         now = self.clock_ms()
         for c in changes:
             self.spot_ms[c.spot] = c.ts_ms
-            state = SpotState.model_validate(
-                {
-                    "spot": c.spot,
-                    "zone": c.zone,
-                    "status": str(c.new),
-                    "ts_ms": c.ts_ms,
-                    "cause": str(c.cause),
-                }
-            )
-            await self.bus.publish(self.keys.spot(c.spot), encode(state))
+            await self.bus.publish(self.keys.spot(c.spot), encode(spot_state(c)))
         for zone in touched:
-            await self.bus.publish(self.keys.zone(zone), encode(self.zone_state(zone, now)))
+            state = zone_state(self.zones, zone, now)
+            await self.bus.publish(self.keys.zone(zone), encode(state))
         for panel in self.panels.affected(touched):
-            await self.bus.publish(self.keys.panel(panel), encode(self.panel_state(panel, now)))
+            shown = panel_state(self.panels, self.zones, panel, now)
+            await self.bus.publish(self.keys.panel(panel), encode(shown))
         self.counters["changes"] += len(changes)
-
-    def zone_state(self, zone: str, now_ms: int) -> ZoneState:
-        c = self.zones.counts(zone, now_ms)
-        return ZoneState.model_validate(
-            {
-                "zone": zone,
-                "total": c.total,
-                "free": c.free,
-                "occupied": c.occupied,
-                "unknown": c.unknown,
-                "closed": c.closed,
-                "occupancy": c.occupancy,
-                "status": str(c.status),
-                "trend": str(c.trend),
-                "ts_ms": now_ms,
-            }
-        )
-
-    def panel_state(self, panel: str, now_ms: int) -> PanelState:
-        d = self.panels.display(panel, self.zones)
-        return PanelState.model_validate(
-            {
-                "panel": d.panel,
-                "name": d.name,
-                "ts_ms": now_ms,
-                "lines": [
-                    {"zone": ln.zone, "arrow": ln.arrow, "free": ln.free, "status": str(ln.status)}
-                    for ln in d.lines
-                ],
-            }
-        )
 
     async def housekeeping(self) -> None:
         now = self.clock_ms()
         await self._commit(self.book.expire(now))
         self.guidance.expire(now)
         self.flush_history(now)
-        stale = [v for v, e in self.vehicles.items() if now - e[0] > self.vehicle_max_age_ms]
-        for v in stale:
-            del self.vehicles[v]
+        self.vehicles.expire(now)
 
     def flush_history(self, now_ms: int) -> asyncio.Future[bool] | None:
         """Write the sampled track points; once an hour, drop those past the retention.
         The future is done once they are in the database."""
-        points, self._history = self._history, []
+        points = self.vehicles.take_history()
         prune = now_ms - self._pruned_ms >= 3_600_000
         if not points and not prune:
             return None
@@ -446,59 +366,11 @@ class ParkingService:
 
     def on_track(self, payload: bytes) -> None:
         """Keep a vehicle's latest estimate (parsed in full only when it is used)."""
-        try:
-            head = orjson.loads(payload)
-            vehicle, ts_ms = head["vehicle"], head["ts_ms"]
-        except (orjson.JSONDecodeError, KeyError, TypeError):
-            self.counters["bad_track"] += 1
-            return
-        if not isinstance(vehicle, str) or not isinstance(ts_ms, int):
-            self.counters["bad_track"] += 1
-            return
-        old = self.vehicles.get(vehicle)
-        if old is not None and ts_ms < old[0]:
-            return
-        last = self._sampled_ms.get(vehicle)
-        sample = last is None or ts_ms - last >= self.history_interval_ms or ts_ms < last
-        if sample or old is None:
-            try:
-                est = decode(TrackEstimate, payload)
-            except ContractError:
-                self.counters["bad_track"] += 1
-                return
-            if est.vehicle != vehicle:
-                self.counters["bad_track"] += 1
-                return
-        self.vehicles[vehicle] = (ts_ms, payload)
-        if sample:
-            self._sampled_ms[vehicle] = ts_ms
-            self._history.append(
-                TrackPoint(
-                    vehicle=est.vehicle,
-                    ts_ms=est.ts_ms,
-                    lat=est.lat,
-                    lon=est.lon,
-                    x_m=est.x_m,
-                    y_m=est.y_m,
-                    speed_mps=est.speed_mps,
-                    heading_deg=est.heading_deg,
-                    radius_m=confidence_radius_m(est.cov_xy_m2),
-                    status=est.status,
-                    road=est.road,
-                )
-            )
+        self.vehicles.offer(payload)
 
     def latest(self, vehicle: str) -> TrackEstimate | None:
         """A vehicle's latest estimate, validated; None if none (or it does not validate)."""
-        entry = self.vehicles.get(vehicle)
-        if entry is None:
-            return None
-        try:
-            return decode(TrackEstimate, entry[1])
-        except ContractError:
-            self.counters["bad_track"] += 1
-            del self.vehicles[vehicle]
-            return None
+        return self.vehicles.latest(vehicle)
 
     async def on_guidance(self, query: Query) -> bytes:
         p = query.params
@@ -588,122 +460,26 @@ class ParkingService:
 
     # -- current state ------------------------------------------------------------------
 
-    def spot_item(self, spot: str, status: str) -> dict[str, object]:
-        ts = self.spot_ms.get(spot)
-        return {"spot": spot, "zone": self.book.zone_of(spot), "status": status, "ts_ms": ts}
+    def state_handler(self, topic: str, handler: StateTopic) -> Callable[[Query], Awaitable[bytes]]:
+        """The queryable of one state topic: its handler, given the item and parameters."""
 
-    def sensor_item(self, sensor: str, now_ms: int) -> dict[str, object]:
-        h = self.book.health(sensor, now_ms)
-        low = h.battery_v is not None and h.battery_v < self.low_battery_v
-        return {
-            "sensor": h.sensor,
-            "spot": h.spot,
-            "last_seq": h.last_seq,
-            "last_seen_ms": h.last_ts_ms,
-            "battery_v": h.battery_v,
-            "low_battery": low,
-            "silent": h.silent,
-            "reports": h.reports,
-            "duplicates": h.duplicates,
-            "stale": h.stale,
-            "missed": h.missed,
-            "restarts": h.restarts,
-        }
-
-    def _int_param(self, params: Mapping[str, str], name: str, default: int) -> int:
-        text = params.get(name)
-        if text is None:
-            return default
-        try:
-            return int(text)
-        except ValueError as exc:
-            raise QueryRefused(orjson.dumps({"error": f"{name} must be an integer"})) from exc
-
-    async def on_state(self, query: Query) -> bytes:
-        now = self.clock_ms()
-        try:
-            _, topic, item = parse_state_query(query.key)
-        except KeySpaceError as exc:
-            raise QueryRefused(b'{"error": "not a state query key"}') from exc
-        items: list[object]
-        if topic == "zones":
-            ids = self.zones.zone_ids if item is None else (item,)
-            if item is not None and item not in self.zones.zone_ids:
-                raise QueryRefused(b'{"error": "unknown zone"}')
-            items = [self.zone_state(z, now).model_dump(mode="json") for z in ids]
-        elif topic == "panels":
-            if item is not None and item not in self.panels.panel_ids:
-                raise QueryRefused(b'{"error": "unknown panel"}')
-            ids = self.panels.panel_ids if item is None else (item,)
-            items = [self.panel_state(p, now).model_dump(mode="json") for p in ids]
-        elif topic == "spots":
-            states = self.book.states()
-            if item is not None and item not in states:
-                raise QueryRefused(b'{"error": "unknown spot"}')
-            pairs = states.items() if item is None else [(item, states[item])]
-            items = [self.spot_item(s, str(st)) for s, st in pairs]
-        elif topic == "sensors":
-            if item is not None and item not in self.site.sensor_index:
-                raise QueryRefused(b'{"error": "unknown sensor"}')
-            ids = tuple(x.id for x in self.site.sensors) if item is None else (item,)
-            items = [self.sensor_item(x, now) for x in ids]
-        elif topic == "vehicles":
-            ids = tuple(self.vehicles) if item is None else (item,)
-            items = [e.model_dump(mode="json") for v in ids if (e := self.latest(v)) is not None]
-        elif topic == "history":
-            vehicle = query.params.get("vehicle", item or "")
+        async def answer(query: Query) -> bytes:
             try:
-                check_chunk(vehicle, "vehicle")
+                _, asked, item = parse_state_query(query.key)
             except KeySpaceError as exc:
-                raise QueryRefused(b'{"error": "vehicle is required"}') from exc
-            until = self._int_param(query.params, "until_ms", now)
-            since = self._int_param(query.params, "since_ms", until - 3_600_000)
-            limit = max(1, min(self._int_param(query.params, "limit", 10_000), 100_000))
-            if (written := self.flush_history(now)) is not None:
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(asyncio.shield(written), 2.0)
-            points = await self._read(
-                lambda s: track_history(s, self.site.id, vehicle, since, until, limit)
-            )
-            items = [p.__dict__ for p in points]
-        elif topic == "audit":
-            since = self._int_param(query.params, "since_ms", 0)
-            limit = max(1, min(self._int_param(query.params, "limit", 500), 10_000))
-            with contextlib.suppress(TimeoutError):  # the newest actions are still queued
-                await asyncio.wait_for(self.writer.flush(), 2.0)
-            records = await self._read(
-                lambda s: audit_records(s, self.site.id, since_ms=since, limit=limit)
-            )
-            items = [r.__dict__ for r in records]
-        elif topic == "site":
-            c = self.zones.site(now)
-            items = [
-                {
-                    "site": self.site.id,
-                    "name": self.site.name,
-                    "total": c.total,
-                    "free": c.free,
-                    "occupied": c.occupied,
-                    "unknown": c.unknown,
-                    "closed": c.closed,
-                    "occupancy": c.occupancy,
-                    "status": str(c.status),
-                    "trend": str(c.trend),
-                    "ts_ms": now,
-                    "vehicles": len(self.vehicles),
-                    "holds": len(self.guidance.holds()),
-                }
-            ]
-        elif topic == "journal":
-            items = [self.journal_stats()]
-        else:
-            raise QueryRefused(b'{"error": "unknown state topic"}')
-        return orjson.dumps(items)
+                raise QueryRefused(b'{"error": "not a state query key"}') from exc
+            if asked != topic:
+                raise QueryRefused(b'{"error": "unknown state topic"}')
+            items = await handler(self, StateQuery(item, query.params, self.clock_ms()))
+            return orjson.dumps(items)
+
+        return answer
 
     # -- serving -----------------------------------------------------------------------------
 
     async def run(self) -> None:
         """Serve until cancelled."""
+        await self.start()
         changes = self.bus.subscribe(self.keys.occupancy_changes(), queue_size=100_000)
         heads = self.bus.subscribe(self.keys.journal_heads(), queue_size=10_000)
         gateways = self.bus.watch_liveliness(self.keys.alive_watch("gateway"))
@@ -712,8 +488,10 @@ class ParkingService:
             self.bus.declare_queryable(self.keys.guidance(), self.on_guidance),
             self.bus.declare_queryable(self.keys.operator(), self.on_operator),
             *(
-                self.bus.declare_queryable(self.keys.state_queryable(topic), self.on_state)
-                for topic in STATE_TOPICS
+                self.bus.declare_queryable(
+                    self.keys.state_queryable(topic), self.state_handler(topic, handler)
+                )
+                for topic, handler in TOPICS.items()
             ),
         ]
         token = self.bus.declare_token(self.keys.alive("parking", "0"))

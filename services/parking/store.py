@@ -38,6 +38,7 @@ from shared.site import Site
 
 __all__ = [
     "AuditRecord",
+    "OccupancyWrite",
     "SensorRecord",
     "SpotEvent",
     "TrackPoint",
@@ -455,3 +456,30 @@ def prune_track_points(session: Session, site_id: str, before_ms: int) -> int:
         )
     )
     return int(getattr(result, "rowcount", 0) or 0)
+
+
+@dataclass
+class OccupancyWrite:
+    """What a batch of journal entries leaves to write: the history rows, the sensors' last
+    reports and the cursors, in one transaction; later batches merge into it while it waits
+    (events appended, the newest record of each sensor and cursor kept)."""
+
+    site_id: str
+    events: list[SpotEvent]
+    sensors: dict[str, SensorRecord]
+    cursors: dict[str, Cursor]  # copies, as they were when the batch was applied
+    now_ms: int
+
+    def merge(self, later: object) -> bool:
+        if not isinstance(later, OccupancyWrite) or later.site_id != self.site_id:
+            return False
+        self.events.extend(later.events)
+        self.sensors.update(later.sensors)
+        self.cursors.update(later.cursors)
+        self.now_ms = later.now_ms
+        return True
+
+    def __call__(self, session: Session) -> None:
+        apply_events(session, self.site_id, self.events)
+        write_sensors(session, self.site_id, list(self.sensors.values()))
+        write_cursors(session, self.site_id, list(self.cursors.values()), self.now_ms)

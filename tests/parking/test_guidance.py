@@ -15,17 +15,10 @@ from rich.console import Console
 
 from bench import guidance as bench
 from field.grid import generate_grid_for_spots
-from services.parking.guidance import (
-    Guidance,
-    GuidanceConfig,
-    GuidanceEngine,
-    PanelBoard,
-    RoadGraph,
-    RoadSpec,
-    SpotSite,
-    heading_from_velocity,
-)
+from services.parking.graph import GuidanceConfig, RoadGraph, RoadSpec
+from services.parking.guidance import Guidance, GuidanceEngine, SpotSite, heading_from_velocity
 from services.parking.occupancy import OccupancyBook, SpotSpec, SpotState
+from services.parking.panels import PanelBoard
 from services.parking.zones import ZoneCounter
 from shared.contracts import OccupancyReport, TrackEstimate
 from shared.site import Site, load_site, parse_site

@@ -97,6 +97,7 @@ def test_a_restarted_parking_service_recovers_what_it_missed(engine: Engine) -> 
             await send(k)
         await _until(lambda: gateway.journal.head == 260)
         restarted = ParkingService(SITE, MemoryBus(net), engine, clock_ms=lambda: NOW + 10**6)
+        await restarted.start()
         assert restarted.follower.cursor("0") is not None  # restored from the database
         assert restarted.book.sensed("A01") is not None
         r_task = asyncio.create_task(restarted.run())

@@ -12,7 +12,7 @@ from sqlalchemy import Engine, func, select
 from sqlalchemy.orm import Session
 
 from gateway.journal import Journal, entry_bytes
-from services.parking.models import OccupancyEventRow
+from services.parking.models import OccupancyEventRow, SpotRow
 from services.parking.service import ParkingService
 from services.runtime.bus import MemoryBus, MemoryNetwork
 from shared.contracts import GuidanceAnswer, PanelState, SpotState, ZoneState, decode
@@ -216,5 +216,18 @@ def test_operator_actions_state_topics_and_history(engine: Engine) -> None:
         assert [p["ts_ms"] for p in window] == [NOW + 4000, NOW + 6000]
         assert await state("vehicles", "car-404") == []
         task.cancel()
+
+    asyncio.run(scenario())
+
+
+def test_building_the_service_leaves_the_database_alone_until_it_starts(engine: Engine) -> None:
+    async def scenario() -> None:
+        svc = ParkingService(SITE, MemoryBus(MemoryNetwork()), engine, clock_ms=lambda: NOW)
+        with Session(engine) as s:
+            assert s.scalar(select(func.count()).select_from(SpotRow)) == 0
+        await svc.start()
+        with Session(engine) as s:
+            assert s.scalar(select(func.count()).select_from(SpotRow)) == len(SITE.sensors)
+        await svc.writer.close()
 
     asyncio.run(scenario())
