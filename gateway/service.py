@@ -31,8 +31,6 @@ from collections import Counter, deque
 from collections.abc import Callable
 from typing import Any
 
-import orjson
-
 from gateway.journal import Journal, entry_bytes, page_bytes
 from gateway.validation import FieldValidator, GatewayLimits, Refusal
 from services.runtime.bus import Bus, BusError, Query, QueryRefused
@@ -165,27 +163,25 @@ class GatewayService:
         await self.bus.publish(self.keys.reject(reject.kind, reject.reason), encode(reject))
 
     async def on_rejects(self, query: Query) -> bytes:
-        """The counts since start and the newest refusals, newest first."""
-        by_reason = [
-            {"kind": kind, "reason": reason, "count": n}
-            for (kind, reason), n in sorted(self.refused.items())
-        ]
-        return orjson.dumps(
-            [
-                {
-                    "since_ms": self.started_ms,
-                    "ts_ms": self.clock_ms(),
-                    "accepted_rssi": self.counters["accepted_rssi"],
-                    "accepted_occupancy": self.counters["accepted_occupancy"],
-                    "refused": sum(self.refused.values()),
-                    # messages on keys outside the key space: no source to refuse to
-                    "bad_keys": self.counters["bad_keys"],
-                    "ignored_keys": self.counters["ignored_keys"],
-                    "by_reason": by_reason,
-                    "recent": [r.model_dump(mode="json") for r in reversed(self.recent)],
-                }
-            ]
+        """The counts since start and the newest refusals, newest first (``RejectStats``)."""
+        from shared.replies import ReasonCount, RejectStats, encode_items
+
+        stats = RejectStats(
+            since_ms=self.started_ms,
+            ts_ms=self.clock_ms(),
+            accepted_rssi=self.counters["accepted_rssi"],
+            accepted_occupancy=self.counters["accepted_occupancy"],
+            refused=sum(self.refused.values()),
+            # messages on keys outside the key space: no source to refuse to
+            bad_keys=self.counters["bad_keys"],
+            ignored_keys=self.counters["ignored_keys"],
+            by_reason=tuple(
+                ReasonCount.model_validate({"kind": kind, "reason": reason, "count": n})
+                for (kind, reason), n in sorted(self.refused.items())
+            ),
+            recent=tuple(reversed(self.recent)),
         )
+        return encode_items([stats])
 
     def head(self) -> bytes:
         """The journal head as a ``JournalHead`` heartbeat."""
@@ -205,7 +201,10 @@ class GatewayService:
             epoch = int(query.params["epoch"]) if "epoch" in query.params else None
             limit = min(int(query.params.get("limit", "5000")), 50_000)
         except ValueError as exc:
-            raise QueryRefused(b'{"error": "after, epoch and limit must be integers"}') from exc
+            from shared.replies import RefusalCode, refusal
+
+            detail = "after, epoch and limit must be integers"
+            raise QueryRefused(refusal(RefusalCode.INVALID, detail)) from exc
         self.counters["journal_queries"] += 1
         return page_bytes(self.instance, self.journal.after(after, epoch, limit))
 

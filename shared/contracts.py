@@ -23,6 +23,8 @@ from pydantic import (
     field_validator,
 )
 
+from shared.ids import Identifier
+
 __all__ = [
     "CONFIDENCE_CHI2_95",
     "SCHEMA_VERSION",
@@ -50,9 +52,6 @@ __all__ = [
 SCHEMA_VERSION = 1
 M = TypeVar("M", bound=BaseModel)
 
-Identifier = Annotated[
-    str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.:-]*$")
-]
 # numbers and booleans are taken as sent, never coerced from strings ("7" is not a seq)
 EpochMs = Annotated[int, Strict(), Field(ge=0, lt=2**53)]
 Seq = Annotated[int, Strict(), Field(ge=0, lt=2**63)]

@@ -25,9 +25,10 @@ Concrete keys are built by ``SiteKeys`` methods named after the thing; subscript
 expressions by the plural methods (``tracks()``, ``shard_measurements(k)``, ...). Parsers
 (``parse_meas`` and friends) take a received key back to its parts and refuse anything else.
 
-Every variable chunk is an identifier: ASCII letters, digits and ``_ . : -``, at least one
-character. That set excludes the Zenoh metacharacters ``/ * $ # ?``, so an id taken from a
-field message can never widen a key into a wildcard or split it into two chunks.
+Every variable chunk is made of identifier characters (``shared.ids.ID_CHARS``: ASCII
+letters, digits and ``_ . : -``), at least one. That set excludes the Zenoh metacharacters
+``/ * $ # ?``, so an id taken from a field message can never widen a key into a wildcard or
+split it into two chunks.
 
 The shard of a vehicle is ``crc32(utf8(vehicle)) mod n``: stable across processes, runs
 and machines (Python's ``hash()`` is salted per process and must never be used for this).
@@ -44,6 +45,8 @@ import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import NamedTuple
+
+from shared.ids import ID_CHARS
 
 __all__ = [
     "ROOT",
@@ -81,7 +84,7 @@ __all__ = [
 
 ROOT = "parkwise"
 
-_CHUNK = re.compile(r"[A-Za-z0-9_.:-]+")
+_CHUNK = re.compile(f"[{ID_CHARS}]+")
 _PARAM_VALUE_FORBIDDEN = frozenset(";#")
 
 
@@ -98,7 +101,7 @@ def check_chunk(value: str, what: str = "chunk") -> str:
     if _CHUNK.fullmatch(value) is None:
         bad = sorted({c for c in value if _CHUNK.fullmatch(c) is None})
         raise KeySpaceError(
-            f"{what} {value!r} has characters outside [A-Za-z0-9_.:-]: {''.join(bad)!r}"
+            f"{what} {value!r} has characters outside [{ID_CHARS}]: {''.join(bad)!r}"
         )
     return value
 

@@ -33,7 +33,10 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
+from services.api.allow import MethodNotAllowed
 from services.api.auth import Authority
+from services.api.clients import ServiceRefused
+from services.api.deps import refused_response
 from services.api.hub import Hub
 from services.api.live import LiveState
 from services.api.metrics import ApiMetrics
@@ -244,6 +247,8 @@ def create_app(
     app.state.ready_cache = (0.0, None)
 
     app.add_middleware(Timing, metrics=metrics)
+    app.add_middleware(MethodNotAllowed, spec=app.openapi)
+    app.add_exception_handler(ServiceRefused, refused_response)
 
     if settings.cors_origins:
         app.add_middleware(

@@ -29,6 +29,7 @@ from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import APIKeyHeader, OAuth2PasswordBearer
 
 from services.api.settings import DEV_OPERATOR, DEV_PASSWORD, ApiSettings
+from services.api.state import ApiState
 
 __all__ = [
     "ANY",
@@ -165,8 +166,7 @@ api_key = APIKeyHeader(name="X-API-Key", auto_error=False, description="A panel'
 
 
 async def authority(request: Request) -> Authority:  # async: no thread hop per request
-    auth: Authority = request.app.state.authority
-    return auth
+    return ApiState(request.app).authority
 
 
 class Access:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Annotated, Any, Literal
 
 import orjson
@@ -10,7 +11,17 @@ from fastapi import APIRouter, Body, Depends, HTTPException, Path, Query, Reques
 from fastapi.security import OAuth2PasswordRequestForm
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
-from services.api.auth import ANY, OPERATOR, PANEL, SITE_READERS, VEHICLE, Authority, Principal
+from services.api.clients import ServiceRefused
+from services.api.deps import (
+    CurrentOperator,
+    CurrentPrincipal,
+    GatewayDep,
+    PanelReader,
+    ParkingDep,
+    SiteReader,
+    StateDep,
+    VehicleReader,
+)
 from services.api.models import (
     AuditOut,
     ErrorOut,
@@ -31,21 +42,31 @@ from services.api.models import (
     VehicleOut,
     ZoneOut,
 )
-from services.runtime.bus import QueryTimeout
-from services.runtime.bus.base import BusError
-from shared.contracts import confidence_radius_m
-from shared.keys import KeySpaceError, selector
+from services.api.state import ApiState
+from shared.contracts import ZoneState, confidence_radius_m
+from shared.ids import ID_MAX_LENGTH, IDENTIFIER_PATTERN
+from shared.replies import SpotItem
 
 __all__ = ["PUBLIC", "api_router", "auth_router", "ops_router", "standards_router"]
 
-ID_PATTERN = r"^[A-Za-z0-9_.:-]{1,64}$"
-Id = Annotated[str, Path(pattern=ID_PATTERN, description="An identifier")]
+Id = Annotated[
+    str,
+    Path(
+        pattern=IDENTIFIER_PATTERN,
+        min_length=1,
+        max_length=ID_MAX_LENGTH,
+        description="An identifier",
+    ),
+]
 ERRORS: dict[int | str, dict[str, Any]] = {
+    400: {"model": ErrorOut, "description": "The request is not valid"},
     401: {"model": ErrorOut, "description": "No or invalid credentials"},
     403: {"model": ErrorOut, "description": "Not allowed for this role or subject"},
     503: {"model": ErrorOut, "description": "A service behind the API did not answer"},
 }
 NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"model": ErrorOut, "description": "Unknown"}}
+# a bounding box: four decimal numbers (degrees), west,south,east,north
+BBOX_PATTERN = r"^\s*-?\d+(\.\d+)?\s*(,\s*-?\d+(\.\d+)?\s*){3}$"
 
 auth_router = APIRouter(prefix="/api/v1/auth", tags=["auth"])
 api_router = APIRouter(prefix="/api/v1", responses=ERRORS)
@@ -68,56 +89,6 @@ def _now_ms() -> int:
     return time.time_ns() // 1_000_000
 
 
-async def ask(
-    request: Request,
-    key: str,
-    params: dict[str, str | int | float] | None = None,
-    payload: bytes | None = None,
-    *,
-    owner: str = "parking",
-) -> Any:
-    """Ask an owner's queryable; its JSON answer, or the HTTP error its refusal means."""
-    app = request.app
-    metric = app.state.metrics.bus_queries
-    topic = key.split("/query/", 1)[-1].split("/")[0:2]
-    label = "/".join(topic)
-    try:
-        sel = selector(key, params or {})
-    except KeySpaceError as exc:
-        raise HTTPException(400, str(exc)) from exc
-    try:
-        replies = await app.state.bus.query(
-            sel, payload, timeout_s=app.state.settings.query_timeout_s
-        )
-    except QueryTimeout as exc:
-        metric.labels(label, "timeout").inc()
-        raise HTTPException(503, f"the {owner} service did not answer in time") from exc
-    except BusError as exc:
-        metric.labels(label, "bus_error").inc()
-        raise HTTPException(503, f"bus error: {exc}") from exc
-    if not replies:
-        metric.labels(label, "unreachable").inc()
-        raise HTTPException(503, f"no {owner} service is reachable")
-    reply = replies[0]
-    if reply.error:
-        metric.labels(label, "refused").inc()
-        try:
-            detail = str(orjson.loads(reply.payload).get("error", "refused"))
-        except (orjson.JSONDecodeError, AttributeError):
-            detail = "refused"
-        code = 404 if detail.startswith(("unknown", "no track")) else 409
-        if detail.endswith(("required", "must be an integer", "must be numbers")):
-            code = 400
-        raise HTTPException(code, detail)
-    metric.labels(label, "ok").inc()
-    return orjson.loads(reply.payload)
-
-
-def _authority(request: Request) -> Authority:
-    auth: Authority = request.app.state.authority
-    return auth
-
-
 # --- auth -------------------------------------------------------------------------------
 
 
@@ -127,13 +98,11 @@ def _authority(request: Request) -> Authority:
     responses={401: {"model": ErrorOut, "description": "Wrong user or password"}},
     summary="Operator login (OAuth2 password flow)",
 )
-async def login(
-    request: Request, form: Annotated[OAuth2PasswordRequestForm, Depends()]
-) -> TokenOut:
-    auth = _authority(request)
+async def login(state: StateDep, form: Annotated[OAuth2PasswordRequestForm, Depends()]) -> TokenOut:
+    auth = state.authority
     if not auth.check_password(form.username, form.password):
         raise HTTPException(401, "wrong user or password", headers={"WWW-Authenticate": "Bearer"})
-    ttl = request.app.state.settings.operator_token_ttl_s
+    ttl = state.settings.operator_token_ttl_s
     token, exp = auth.issue("operator", form.username, ttl)
     return TokenOut(
         access_token=token, role="operator", subject=form.username, expires_at_ms=exp * 1000
@@ -146,11 +115,11 @@ async def login(
     responses={401: {"model": ErrorOut, "description": "Wrong pairing code"}},
     summary="Pair a phone with a vehicle: a driver token for that vehicle only",
 )
-async def pair(request: Request, body: PairIn) -> TokenOut:
-    auth = _authority(request)
+async def pair(state: StateDep, body: PairIn) -> TokenOut:
+    auth = state.authority
     if not auth.check_pairing(body.vehicle, body.code):
         raise HTTPException(401, "wrong pairing code for this vehicle")
-    ttl = request.app.state.settings.driver_token_ttl_s
+    ttl = state.settings.driver_token_ttl_s
     token, exp = auth.issue("driver", body.vehicle, ttl)
     return TokenOut(
         access_token=token, role="driver", subject=body.vehicle, expires_at_ms=exp * 1000
@@ -160,45 +129,47 @@ async def pair(request: Request, body: PairIn) -> TokenOut:
 # --- site, zones, spots, sensors ------------------------------------------------------------
 
 
-def _site_id(request: Request, site: str) -> None:
-    if site != request.app.state.site.id:
+def _site_id(state: ApiState, site: str) -> None:
+    if site != state.site.id:
         raise HTTPException(404, "unknown site")
 
 
-async def _site_out(request: Request) -> SiteOut:
-    s = request.app.state.site
-    (c,) = await ask(request, request.app.state.keys.state("site"))
+async def _site_out(state: ApiState, parking: ParkingDep) -> SiteOut:
+    s = state.site
+    c = await parking.site()
     return SiteOut(
         site=s.id,
         name=s.name,
         origin_lat=s.frame.lat,
         origin_lon=s.frame.lon,
-        total=c["total"],
-        free=c["free"],
-        occupied=c["occupied"],
-        unknown=c["unknown"],
-        closed=c["closed"],
-        occupancy=c["occupancy"],
-        status=c["status"],
-        trend=c["trend"],
-        vehicles=c["vehicles"],
-        holds=c["holds"],
-        ts_ms=c["ts_ms"],
-        tile_url=request.app.state.settings.tile_url,
+        total=c.total,
+        free=c.free,
+        occupied=c.occupied,
+        unknown=c.unknown,
+        closed=c.closed,
+        occupancy=c.occupancy,
+        status=c.status,
+        trend=c.trend,
+        vehicles=c.vehicles,
+        holds=c.holds,
+        ts_ms=c.ts_ms,
+        tile_url=state.settings.tile_url,
     )
 
 
 @api_router.get("/sites", response_model=list[SiteOut], tags=["site"], summary="Sites served")
-async def sites(request: Request, _: Annotated[Principal, Depends(ANY)]) -> list[SiteOut]:
-    return [await _site_out(request)]
+async def sites(state: StateDep, parking: ParkingDep, _: CurrentPrincipal) -> list[SiteOut]:
+    return [await _site_out(state, parking)]
 
 
 @api_router.get(
     "/sites/{site}", response_model=SiteOut, tags=["site"], responses=NOT_FOUND, summary="A site"
 )
-async def site_detail(request: Request, site: Id, _: Annotated[Principal, Depends(ANY)]) -> SiteOut:
-    _site_id(request, site)
-    return await _site_out(request)
+async def site_detail(
+    state: StateDep, parking: ParkingDep, site: Id, _: CurrentPrincipal
+) -> SiteOut:
+    _site_id(state, site)
+    return await _site_out(state, parking)
 
 
 @api_router.get(
@@ -207,107 +178,107 @@ async def site_detail(request: Request, site: Id, _: Annotated[Principal, Depend
     responses=NOT_FOUND,
     summary="The site plan: the site file (GeoJSON: sensors, roads, zones, panels)",
 )
-async def site_plan(
-    request: Request, site: Id, _: Annotated[Principal, Depends(ANY)]
-) -> dict[str, Any]:
-    _site_id(request, site)
-    raw: dict[str, Any] = request.app.state.site.raw
+async def site_plan(state: StateDep, site: Id, _: CurrentPrincipal) -> dict[str, Any]:
+    _site_id(state, site)
+    raw: dict[str, Any] = state.site.raw
     return raw
 
 
-def _zone_out(request: Request, z: dict[str, Any]) -> ZoneOut:
-    names: dict[str, str] = request.app.state.zone_names
-    return ZoneOut.model_validate({**z, "name": names.get(z["zone"], z["zone"])})
+def _zone_out(state: ApiState, z: ZoneState) -> ZoneOut:
+    return ZoneOut.model_validate({**z.model_dump(), "name": state.zone_names.get(z.zone, z.zone)})
 
 
 @api_router.get("/zones", response_model=list[ZoneOut], tags=["site"], summary="Every zone")
-async def zones(request: Request, _: Annotated[Principal, Depends(ANY)]) -> list[ZoneOut]:
-    items = await ask(request, request.app.state.keys.state("zones"))
-    return [_zone_out(request, z) for z in items]
+async def zones(state: StateDep, parking: ParkingDep, _: CurrentPrincipal) -> list[ZoneOut]:
+    return [_zone_out(state, z) for z in await parking.zones()]
 
 
 @api_router.get(
     "/zones/{zone}", response_model=ZoneOut, tags=["site"], responses=NOT_FOUND, summary="A zone"
 )
-async def zone_detail(request: Request, zone: Id, _: Annotated[Principal, Depends(ANY)]) -> ZoneOut:
-    (z,) = await ask(request, request.app.state.keys.state("zones", zone))
-    return _zone_out(request, z)
+async def zone_detail(
+    state: StateDep, parking: ParkingDep, zone: Id, _: CurrentPrincipal
+) -> ZoneOut:
+    (z,) = await parking.zones(zone)
+    return _zone_out(state, z)
 
 
-def _spot_out(request: Request, item: dict[str, Any]) -> SpotOut:
-    sensor = request.app.state.sensor_of_spot[item["spot"]]
+def _spot_out(state: ApiState, item: SpotItem) -> SpotOut:
+    sensor = state.sensor_of_spot[item.spot]
     return SpotOut(
-        spot=item["spot"],
-        zone=item["zone"],
+        spot=item.spot,
+        zone=item.zone,
         sensor=sensor.id,
-        status=item["status"],
-        ts_ms=item.get("ts_ms"),
+        status=item.status,
+        ts_ms=item.ts_ms,
         lat=sensor.lat,
         lon=sensor.lon,
     )
 
 
-def _bbox(text: str | None) -> tuple[float, float, float, float] | None:
+def _in_bbox(text: str | None) -> Callable[[float, float], bool]:
+    """Whether a point (lon, lat) is in the box; a box with ``west > east`` crosses the
+    antimeridian (RFC 7946, 5.2), one with ``south > north`` holds nothing."""
     if text is None:
-        return None
-    try:
-        west, south, east, north = (float(v) for v in text.split(","))
-    except ValueError as exc:
-        raise HTTPException(400, "bbox is west,south,east,north in degrees") from exc
-    if not (west <= east and south <= north):
-        raise HTTPException(400, "bbox must have west <= east and south <= north")
-    return west, south, east, north
+        return lambda lon, lat: True
+    west, south, east, north = (float(v) for v in text.split(","))
+    if west <= east:
+        return lambda lon, lat: west <= lon <= east and south <= lat <= north
+    return lambda lon, lat: (lon >= west or lon <= east) and south <= lat <= north
 
 
 @api_router.get("/spots", response_model=list[SpotOut], tags=["site"], summary="Spots, filtered")
 async def spots(
-    request: Request,
-    _: Annotated[Principal, Depends(SITE_READERS)],
-    zone: Annotated[str | None, Query(pattern=ID_PATTERN)] = None,
+    state: StateDep,
+    parking: ParkingDep,
+    _: SiteReader,
+    zone: Annotated[
+        str | None, Query(pattern=IDENTIFIER_PATTERN, min_length=1, max_length=ID_MAX_LENGTH)
+    ] = None,
     status: Literal["free", "occupied", "unknown", "closed"] | None = None,
     bbox: Annotated[
         str | None,
-        Query(description="west,south,east,north (degrees)", examples=["2.10,41.50,2.12,41.51"]),
+        Query(
+            description="west,south,east,north (degrees; west > east crosses the antimeridian)",
+            pattern=BBOX_PATTERN,
+            max_length=200,
+            examples=["2.10,41.50,2.12,41.51"],
+        ),
     ] = None,
 ) -> list[SpotOut]:
-    box = _bbox(bbox)
-    items = await ask(request, request.app.state.keys.state("spots"))
+    inside = _in_bbox(bbox)
     out = []
-    for item in items:
-        if zone is not None and item["zone"] != zone:
+    for item in await parking.spots():
+        if zone is not None and item.zone != zone:
             continue
-        if status is not None and item["status"] != status:
+        if status is not None and item.status != status:
             continue
-        s = _spot_out(request, item)
-        if box is not None and not (box[0] <= s.lon <= box[2] and box[1] <= s.lat <= box[3]):
-            continue
-        out.append(s)
+        s = _spot_out(state, item)
+        if inside(s.lon, s.lat):
+            out.append(s)
     return out
 
 
 @api_router.get(
     "/spots/{spot}", response_model=SpotOut, tags=["site"], responses=NOT_FOUND, summary="A spot"
 )
-async def spot_detail(
-    request: Request, spot: Id, _: Annotated[Principal, Depends(SITE_READERS)]
-) -> SpotOut:
-    (item,) = await ask(request, request.app.state.keys.state("spots", spot))
-    return _spot_out(request, item)
+async def spot_detail(state: StateDep, parking: ParkingDep, spot: Id, _: SiteReader) -> SpotOut:
+    (item,) = await parking.spots(spot)
+    return _spot_out(state, item)
 
 
 @api_router.get("/sensors", response_model=list[SensorOut], tags=["site"], summary="Sensor health")
 async def sensors(
-    request: Request,
-    _: Annotated[Principal, Depends(OPERATOR)],
+    parking: ParkingDep,
+    _: CurrentOperator,
     silent: bool | None = None,
     low_battery: bool | None = None,
 ) -> list[SensorOut]:
-    items = await ask(request, request.app.state.keys.state("sensors"))
     return [
-        SensorOut.model_validate(i)
-        for i in items
-        if (silent is None or i["silent"] == silent)
-        and (low_battery is None or i["low_battery"] == low_battery)
+        SensorOut.model_validate(i.model_dump())
+        for i in await parking.sensors()
+        if (silent is None or i.silent == silent)
+        and (low_battery is None or i.low_battery == low_battery)
     ]
 
 
@@ -318,11 +289,9 @@ async def sensors(
     responses=NOT_FOUND,
     summary="One sensor's health",
 )
-async def sensor_detail(
-    request: Request, sensor: Id, _: Annotated[Principal, Depends(OPERATOR)]
-) -> SensorOut:
-    (item,) = await ask(request, request.app.state.keys.state("sensors", sensor))
-    return SensorOut.model_validate(item)
+async def sensor_detail(parking: ParkingDep, sensor: Id, _: CurrentOperator) -> SensorOut:
+    (item,) = await parking.sensors(sensor)
+    return SensorOut.model_validate(item.model_dump())
 
 
 # --- vehicles ----------------------------------------------------------------------------
@@ -344,10 +313,8 @@ def vehicle_out(data: dict[str, Any], trail: list[tuple[int, float, float]]) -> 
 @api_router.get(
     "/vehicles", response_model=list[VehicleOut], tags=["vehicles"], summary="Live vehicles"
 )
-async def vehicles(
-    request: Request, _: Annotated[Principal, Depends(OPERATOR)]
-) -> list[VehicleOut]:
-    live = request.app.state.live
+async def vehicles(state: StateDep, _: CurrentOperator) -> list[VehicleOut]:
+    live = state.live
     out = []
     for v in list(live.vehicles):
         e = live.latest(v)
@@ -364,45 +331,42 @@ async def vehicles(
     summary="A vehicle's latest estimate",
 )
 async def vehicle_detail(
-    request: Request, vehicle: Id, _: Annotated[Principal, Depends(VEHICLE)]
+    state: StateDep, parking: ParkingDep, vehicle: Id, _: VehicleReader
 ) -> VehicleOut:
-    e = request.app.state.live.latest(vehicle)
+    e = state.live.latest(vehicle)
     if e is not None:
         return vehicle_out(e.data, list(e.trail))
     # not seen by this replica (just started): the parking service keeps the latest too
-    items = await ask(request, request.app.state.keys.state("vehicles", vehicle))
+    items = await parking.vehicles(vehicle)
     if not items:
         raise HTTPException(404, "no live track for this vehicle")
-    return vehicle_out(items[0], [])
+    return vehicle_out(items[0].model_dump(mode="json"), [])
 
 
 @api_router.get(
     "/vehicles/{vehicle}/history",
     response_model=HistoryOut,
     tags=["vehicles"],
-    summary="A vehicle's positions over a time range (sampled)",
+    summary="A vehicle's positions over a time range (sampled; empty when since_ms > until_ms)",
 )
 async def vehicle_history(
-    request: Request,
+    parking: ParkingDep,
     vehicle: Id,
-    _: Annotated[Principal, Depends(VEHICLE)],
+    _: VehicleReader,
     since_ms: Annotated[int | None, Query(ge=0, le=2**53)] = None,
     until_ms: Annotated[int | None, Query(ge=0, le=2**53)] = None,
     limit: Annotated[int, Query(ge=1, le=100_000)] = 10_000,
 ) -> HistoryOut:
     until = _now_ms() if until_ms is None else until_ms
     since = until - 3_600_000 if since_ms is None else since_ms
-    if since > until:
-        raise HTTPException(400, "since_ms must not be after until_ms")
-    params: dict[str, str | int | float] = {
-        "vehicle": vehicle,
-        "since_ms": since,
-        "until_ms": until,
-        "limit": limit,
-    }
-    points = await ask(request, request.app.state.keys.state("history"), params)
+    points = [] if since > until else await parking.history(vehicle, since, until, limit)
     return HistoryOut.model_validate(
-        {"vehicle": vehicle, "since_ms": since, "until_ms": until, "points": points}
+        {
+            "vehicle": vehicle,
+            "since_ms": since,
+            "until_ms": until,
+            "points": [p.model_dump() for p in points],
+        }
     )
 
 
@@ -416,21 +380,19 @@ async def vehicle_history(
     },
     summary="Guide a vehicle to the best free spot and hold it",
 )
-async def guidance(
-    request: Request, vehicle: Id, _: Annotated[Principal, Depends(VEHICLE)]
-) -> GuidanceOut:
-    g = await ask(request, request.app.state.keys.guidance(), {"vehicle": vehicle})
+async def guidance(parking: ParkingDep, vehicle: Id, _: VehicleReader) -> GuidanceOut:
+    g = await parking.guide(vehicle)
     return GuidanceOut(
-        vehicle=g["vehicle"],
-        spot=g["spot"],
-        zone=g["zone"],
-        spot_lat=g["spot_lat"],
-        spot_lon=g["spot_lon"],
-        distance_m=g["distance_m"],
-        eta_s=g["eta_s"],
-        route=[(p[0], p[1]) for p in g["route_latlon"]],
-        roads=g["roads"],
-        hold_expires_ms=g["hold_expires_ms"],
+        vehicle=g.vehicle,
+        spot=g.spot,
+        zone=g.zone,
+        spot_lat=g.spot_lat,
+        spot_lon=g.spot_lon,
+        distance_m=g.distance_m,
+        eta_s=g.eta_s,
+        route=list(g.route_latlon),
+        roads=list(g.roads),
+        hold_expires_ms=g.hold_expires_ms,
     )
 
 
@@ -440,20 +402,17 @@ async def guidance(
     tags=["vehicles"],
     summary="Release the vehicle's hold (the driver has parked or given up)",
 )
-async def release(
-    request: Request, vehicle: Id, _: Annotated[Principal, Depends(VEHICLE)]
-) -> ReleaseOut:
-    out = await ask(request, request.app.state.keys.guidance(), {"vehicle": vehicle, "release": 1})
-    return ReleaseOut(vehicle=vehicle, released=bool(out.get("released")))
+async def release(parking: ParkingDep, vehicle: Id, _: VehicleReader) -> ReleaseOut:
+    out = await parking.release(vehicle)
+    return ReleaseOut(vehicle=vehicle, released=out.released)
 
 
 # --- panels ---------------------------------------------------------------------------------
 
 
 @api_router.get("/panels", response_model=list[PanelOut], tags=["panels"], summary="Every panel")
-async def panels(request: Request, _: Annotated[Principal, Depends(OPERATOR)]) -> list[PanelOut]:
-    items = await ask(request, request.app.state.keys.state("panels"))
-    return [PanelOut.model_validate(p) for p in items]
+async def panels(parking: ParkingDep, _: CurrentOperator) -> list[PanelOut]:
+    return [PanelOut.model_validate(p.model_dump()) for p in await parking.panels()]
 
 
 @api_router.get(
@@ -463,11 +422,9 @@ async def panels(request: Request, _: Annotated[Principal, Depends(OPERATOR)]) -
     responses=NOT_FOUND,
     summary="What a panel shows",
 )
-async def panel_detail(
-    request: Request, panel: Id, _: Annotated[Principal, Depends(PANEL)]
-) -> PanelOut:
-    (item,) = await ask(request, request.app.state.keys.state("panels", panel))
-    return PanelOut.model_validate(item)
+async def panel_detail(parking: ParkingDep, panel: Id, _: PanelReader) -> PanelOut:
+    (item,) = await parking.panels(panel)
+    return PanelOut.model_validate(item.model_dump())
 
 
 # --- operator ------------------------------------------------------------------------------
@@ -476,24 +433,21 @@ async def panel_detail(
 @api_router.get(
     "/rejects", response_model=RejectsOut, tags=["operator"], summary="Refused field messages"
 )
-async def rejects(request: Request, _: Annotated[Principal, Depends(OPERATOR)]) -> RejectsOut:
-    (item,) = await ask(request, request.app.state.keys.state("rejects"), owner="gateway")
-    return RejectsOut.model_validate(item)
+async def rejects(gateway: GatewayDep, _: CurrentOperator) -> RejectsOut:
+    stats = await gateway.rejects()
+    return RejectsOut.model_validate(stats.model_dump())
 
 
 async def _spot_action(
-    request: Request, spot: str, action: str, who: Principal, body: SpotActionIn | None
+    parking: ParkingDep,
+    spot: str,
+    action: Literal["close", "reopen"],
+    who: CurrentOperator,
+    body: SpotActionIn | None,
 ) -> SpotActionOut:
-    payload = orjson.dumps(
-        {
-            "action": action,
-            "spot": spot,
-            "actor": who.subject,
-            "reason": "" if body is None else body.reason,
-        }
-    )
-    out = await ask(request, request.app.state.keys.operator(), None, payload)
-    return SpotActionOut.model_validate(out)
+    reason = "" if body is None else body.reason
+    out = await parking.spot_action(action, spot, who.subject, reason)
+    return SpotActionOut.model_validate(out.model_dump())
 
 
 @api_router.post(
@@ -504,12 +458,12 @@ async def _spot_action(
     summary="Close a spot (audited)",
 )
 async def close_spot(
-    request: Request,
+    parking: ParkingDep,
     spot: Id,
-    who: Annotated[Principal, Depends(OPERATOR)],
+    who: CurrentOperator,
     body: Annotated[SpotActionIn | None, Body()] = None,
 ) -> SpotActionOut:
-    return await _spot_action(request, spot, "close", who, body)
+    return await _spot_action(parking, spot, "close", who, body)
 
 
 @api_router.post(
@@ -520,32 +474,32 @@ async def close_spot(
     summary="Reopen a closed spot (audited)",
 )
 async def reopen_spot(
-    request: Request,
+    parking: ParkingDep,
     spot: Id,
-    who: Annotated[Principal, Depends(OPERATOR)],
+    who: CurrentOperator,
     body: Annotated[SpotActionIn | None, Body()] = None,
 ) -> SpotActionOut:
-    return await _spot_action(request, spot, "reopen", who, body)
+    return await _spot_action(parking, spot, "reopen", who, body)
 
 
 @api_router.get(
     "/audit", response_model=list[AuditOut], tags=["operator"], summary="Operator actions"
 )
 async def audit(
-    request: Request,
-    _: Annotated[Principal, Depends(OPERATOR)],
+    parking: ParkingDep,
+    _: CurrentOperator,
     since_ms: Annotated[int, Query(ge=0, le=2**53)] = 0,
     limit: Annotated[int, Query(ge=1, le=10_000)] = 500,
 ) -> list[AuditOut]:
-    items = await ask(
-        request, request.app.state.keys.state("audit"), {"since_ms": since_ms, "limit": limit}
-    )
-    return [AuditOut.model_validate(i) for i in items]
+    return [AuditOut.model_validate(i.model_dump()) for i in await parking.audit(since_ms, limit)]
 
 
 # --- standards -------------------------------------------------------------------------------
 
 NGSI_TYPES = ("OffStreetParking", "ParkingGroup", "ParkingSpot")
+NgsiFormat = Annotated[
+    Literal["normalized", "keyValues", "simplified"] | None, Query(examples=["normalized"])
+]
 _NGSI_ERRORS = "https://uri.etsi.org/ngsi-ld/errors/"
 
 
@@ -565,30 +519,22 @@ def _representation(request: Request, options: str | None, format: str | None) -
         return _ngsi_error(code, "NotAcceptable" if code == 406 else "BadRequestData", str(exc))
 
 
-async def _ngsi_views(request: Request, want: set[str]) -> tuple[Any, list[Any], list[Any]]:
+async def _ngsi_views(
+    state: ApiState, parking: ParkingDep, want: set[str]
+) -> tuple[Any, list[Any], list[Any]]:
     from services.api import standards as sd
-    from shared.contracts import ZoneState
 
-    site = request.app.state.site
-    keys = request.app.state.keys
+    site = state.site
     zones: list[Any] = []
     spot_views: list[Any] = []
     if want & {"OffStreetParking", "ParkingGroup"}:
-        items = await ask(request, keys.state("zones"))
-        zones = sd.zone_views(site, [ZoneState.model_validate(z) for z in items])
+        zones = sd.zone_views(site, await parking.zones())
     if "ParkingSpot" in want:
-        by_spot = request.app.state.sensor_of_spot
-        for item in await ask(request, keys.state("spots")):
-            sensor = by_spot[item["spot"]]
+        by_spot = state.sensor_of_spot
+        for item in await parking.spots():
+            sensor = by_spot[item.spot]
             spot_views.append(
-                sd.SpotView(
-                    item["spot"],
-                    item["zone"],
-                    item["status"],
-                    item.get("ts_ms"),
-                    sensor.lat,
-                    sensor.lon,
-                )
+                sd.SpotView(item.spot, item.zone, item.status, item.ts_ms, sensor.lat, sensor.lon)
             )
     return sd.site_view(site), zones, spot_views
 
@@ -607,13 +553,15 @@ async def _ngsi_views(request: Request, want: set[str]) -> tuple[Any, list[Any],
 )
 async def ngsi_entities(
     request: Request,
-    _: Annotated[Principal, Depends(OPERATOR)],
+    state: StateDep,
+    parking: ParkingDep,
+    _: CurrentOperator,
     type: Annotated[
         str | None, Query(description="Comma-separated entity types", examples=["ParkingSpot"])
     ] = None,
     id: Annotated[str | None, Query(description="Comma-separated entity ids")] = None,
     options: Annotated[str | None, Query(examples=["keyValues"])] = None,
-    format: Annotated[str | None, Query(examples=["normalized"])] = None,
+    format: NgsiFormat = None,
     limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
     offset: Annotated[int, Query(ge=0)] = 0,
 ) -> Response:
@@ -628,7 +576,7 @@ async def ngsi_entities(
         # an NGSI-LD broker answers an unknown type with an empty list
         types -= unknown
     ids = None if id is None else {i.strip() for i in id.split(",") if i.strip()}
-    site, zones, spot_views = await _ngsi_views(request, types)
+    site, zones, spot_views = await _ngsi_views(state, parking, types)
     out: list[dict[str, Any]] = []
     if "OffStreetParking" in types:
         out.append(sd.offstreet_parking(site, zones, rep))
@@ -653,10 +601,12 @@ async def ngsi_entities(
 )
 async def ngsi_entity(
     request: Request,
+    state: StateDep,
+    parking: ParkingDep,
     entity_id: Annotated[str, Path(max_length=200)],
-    _: Annotated[Principal, Depends(OPERATOR)],
+    _: CurrentOperator,
     options: str | None = None,
-    format: str | None = None,
+    format: NgsiFormat = None,
 ) -> Response:
     from services.api import standards as sd
 
@@ -667,7 +617,7 @@ async def ngsi_entity(
     kind = parts[2] if len(parts) >= 4 and parts[:2] == ["urn", "ngsi-ld"] else None
     if kind not in NGSI_TYPES:
         return _ngsi_error(404, "ResourceNotFound", f"no entity {entity_id!r}")
-    site, zones, spot_views = await _ngsi_views(request, {kind})
+    site, zones, spot_views = await _ngsi_views(state, parking, {kind})
     if kind == "OffStreetParking":
         found = [sd.offstreet_parking(site, zones, rep)]
     elif kind == "ParkingGroup":
@@ -685,13 +635,11 @@ async def ngsi_entity(
     summary="DATEX II 2.3 parking status publication (XML), one record per zone",
     responses={200: {"content": {"application/xml": {}}, "description": "d2LogicalModel"}},
 )
-async def datex_status(request: Request, _: Annotated[Principal, Depends(OPERATOR)]) -> Response:
+async def datex_status(state: StateDep, parking: ParkingDep, _: CurrentOperator) -> Response:
     from services.api import standards as sd
-    from shared.contracts import ZoneState
 
-    site = request.app.state.site
-    items = await ask(request, request.app.state.keys.state("zones"))
-    zones = sd.zone_views(site, [ZoneState.model_validate(z) for z in items])
+    site = state.site
+    zones = sd.zone_views(site, await parking.zones())
     body = sd.datex_parking_status(site.id, site.name, zones, _now_ms())
     return Response(body, media_type="application/xml")
 
@@ -710,25 +658,25 @@ async def healthz() -> HealthOut:
     responses={503: {"model": ReadyOut, "description": "Not ready"}},
     summary="The bus is open and the parking service answers",
 )
-async def readyz(request: Request, response: Response) -> ReadyOut:
-    state = request.app.state
+async def readyz(state: StateDep, response: Response) -> ReadyOut:
     t, cached = state.ready_cache
     if cached is not None and time.monotonic() - t < 1.0:
         out: ReadyOut = cached
     else:
-        bus = state.bus
-        bus_ok = not bus.closed
+        bus_ok = not state.bus.closed
         parking_ok = gateway_ok = False
         detail = ""
         if bus_ok:
             try:
-                parking_ok = bool(await bus.query(state.keys.state("site"), timeout_s=1.0))
-            except BusError as exc:
-                detail = f"parking: {exc}"
+                await state.parking(1.0, counted=False).site()
+                parking_ok = True
+            except ServiceRefused as exc:
+                detail = f"parking: {exc.detail}"
             try:
-                gateway_ok = bool(await bus.query(state.keys.state("rejects"), timeout_s=1.0))
-            except BusError as exc:
-                detail = f"{detail} gateway: {exc}".strip()
+                await state.gateway(1.0, counted=False).rejects()
+                gateway_ok = True
+            except ServiceRefused as exc:
+                detail = f"{detail} gateway: {exc.detail}".strip()
         out = ReadyOut(
             ready=bus_ok and parking_ok,
             bus=bus_ok,
@@ -748,22 +696,17 @@ async def readyz(request: Request, response: Response) -> ReadyOut:
     response_class=Response,
     responses={200: {"content": {CONTENT_TYPE_LATEST: {}}, "description": "Text exposition"}},
 )
-async def metrics(request: Request) -> Response:
-    state = request.app.state
+async def metrics(state: StateDep) -> Response:
     m = state.metrics
-    hub = state.hub
     counts: dict[str, int] = {"operator": 0, "driver": 0, "panel": 0}
-    for c in hub.clients:
+    for c in state.hub.clients:
         counts[c.principal.role] += 1
     for role, n in counts.items():
         m.ws_clients.labels(role).set(n)
     journal: dict[str, Any] | None = None
     try:
-        replies = await state.bus.query(state.keys.state("journal"), timeout_s=1.0)
-        ok = [r for r in replies if not r.error]
-        if ok:
-            journal = orjson.loads(ok[0].payload)[0]
-    except (BusError, orjson.JSONDecodeError, IndexError, TypeError):
+        journal = (await state.parking(1.0, counted=False).journal()).model_dump(mode="json")
+    except ServiceRefused:
         journal = None
     m.set_parking(journal)
     return Response(generate_latest(m.registry), media_type=CONTENT_TYPE_LATEST)

@@ -27,16 +27,17 @@ import asyncio
 import contextlib
 import logging
 import time
+from collections.abc import Awaitable, Sequence
 from typing import Annotated, Any, Literal
 
 import orjson
 from fastapi import APIRouter, FastAPI, Query, WebSocket, WebSocketDisconnect
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from services.api.auth import Authority, Principal
-from services.api.hub import Client, Hub, topic_allowed
-from services.api.live import LiveState
-from services.runtime.bus.base import BusError
+from services.api.auth import Principal
+from services.api.clients import ServiceRefused
+from services.api.hub import Client, topic_allowed
+from services.api.state import ApiState
 from shared.keys import KeySpaceError, check_chunk
 
 __all__ = ["close_all", "heartbeat", "router", "snapshot"]
@@ -77,22 +78,18 @@ def _topic_name(msg: ClientMessage) -> str:
 
 
 async def snapshot(app: FastAPI, client: Client, topic: str) -> None:
-    """The current state of a topic, offered to the client as ordinary frames."""
-    live: LiveState = app.state.live
-    keys = app.state.keys
-    bus = app.state.bus
-    timeout = app.state.settings.query_timeout_s
+    """The current state of a topic, offered to the client as ordinary frames (nothing of
+    what the parking service does not answer: the live frames follow anyway)."""
+    state = ApiState(app)
+    live = state.live
+    parking = state.parking()
     kind, _, item = topic.partition(":")
 
-    async def ask(key: str) -> list[Any]:
+    async def ask(question: Awaitable[Sequence[BaseModel]]) -> list[dict[str, Any]]:
         try:
-            replies = await bus.query(key, timeout_s=timeout)
-        except BusError:
+            return [x.model_dump(mode="json") for x in await question]
+        except ServiceRefused:
             return []
-        if not replies or replies[0].error:
-            return []
-        out: list[Any] = orjson.loads(replies[0].payload)
-        return out
 
     if kind == "vehicle":
         e = live.latest(item)
@@ -104,23 +101,23 @@ async def snapshot(app: FastAPI, client: Client, topic: str) -> None:
             if e is not None:
                 client.offer(live.frame("track", e.payload))
     if kind == "zone":
-        for z in await ask(keys.state("zones", item)):
+        for z in await ask(parking.zones(item)):
             client.offer(_frame("zone", z))
-        for s in await ask(keys.state("spots")):
+        for s in await ask(parking.spots()):
             if s["zone"] == item:
                 client.offer(_frame("spot", s))
     if kind == "panel":
-        for p in await ask(keys.state("panels", item)):
+        for p in await ask(parking.panels(item)):
             client.offer(_frame("panel", p))
     if kind == "all":
-        for z in await ask(keys.state("zones")):
+        for z in await ask(parking.zones()):
             client.offer(_frame("zone", z))
-        for p in await ask(keys.state("panels")):
+        for p in await ask(parking.panels()):
             client.offer(_frame("panel", p))
 
 
 async def _pump(ws: WebSocket, client: Client, app: FastAPI) -> None:
-    sent_metric = app.state.metrics.ws_frames_sent
+    sent_metric = ApiState(app).metrics.ws_frames_sent
     while True:
         frames = await client.next_frames()
         for f in frames:
@@ -136,9 +133,8 @@ async def websocket(
     key: Annotated[str | None, Query()] = None,
 ) -> None:
     app: FastAPI = ws.app
-    auth: Authority = app.state.authority
-    hub: Hub = app.state.hub
-    settings = app.state.settings
+    state = ApiState(app)
+    auth, hub, settings = state.authority, state.hub, state.settings
     await ws.accept()
     who: Principal | None = auth.principal(token, key)
     if who is None:
@@ -183,8 +179,7 @@ async def websocket(
 
 
 async def _subscribe(app: FastAPI, client: Client, topic: str) -> None:
-    hub: Hub = app.state.hub
-    hub.subscribe(client, topic)
+    ApiState(app).hub.subscribe(client, topic)
     client.offer(_frame("subscribed", {"topic": topic}))
     await snapshot(app, client, topic)
 
@@ -215,15 +210,15 @@ async def _handle(app: FastAPI, client: Client, text: str) -> None:
             return
         await _subscribe(app, client, topic)
     else:
-        app.state.hub.unsubscribe(client, topic)
+        ApiState(app).hub.unsubscribe(client, topic)
         client.offer(_frame("unsubscribed", {"topic": topic}))
 
 
 async def heartbeat(app: FastAPI) -> None:
     """Every ``ws_heartbeat_s``: a heartbeat frame to every client; drops into the metrics."""
-    hub: Hub = app.state.hub
-    every = app.state.settings.ws_heartbeat_s
-    dropped_metric = app.state.metrics.ws_frames_dropped
+    state = ApiState(app)
+    hub, every = state.hub, state.settings.ws_heartbeat_s
+    dropped_metric = state.metrics.ws_frames_dropped
     while True:
         await asyncio.sleep(every)
         now = _now_ms()
@@ -239,5 +234,5 @@ async def heartbeat(app: FastAPI) -> None:
 
 async def close_all(app: FastAPI) -> None:
     """Nothing to close: each connection ends with the server; clients reconnect."""
-    hub: Hub = app.state.hub
+    hub = ApiState(app).hub
     log.info("closing websockets", extra={"clients": len(hub.clients)})

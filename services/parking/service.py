@@ -52,7 +52,7 @@ from services.parking.guidance import GuidanceEngine
 from services.parking.journal import Cursor, Decision, JournalFollower
 from services.parking.occupancy import OccupancyBook, SpotChange, SpotState
 from services.parking.panels import PanelBoard
-from services.parking.state import TOPICS, StateQuery, StateTopic
+from services.parking.state import TOPICS, StateQuery, StateTopic, refused
 from services.parking.store import (
     AuditRecord,
     OccupancyWrite,
@@ -70,7 +70,7 @@ from services.parking.vehicles import VehicleBook
 from services.parking.views import panel_state, spot_state, zone_state
 from services.parking.writer import DbWriter
 from services.parking.zones import ZoneCounter
-from services.runtime.bus import Bus, BusError, Query, QueryRefused, Sample
+from services.runtime.bus import Bus, BusError, Query, Sample
 from shared.contracts import (
     ContractError,
     GuidanceAnswer,
@@ -82,6 +82,7 @@ from shared.contracts import (
     encode,
 )
 from shared.keys import KeySpaceError, SiteKeys, parse_alive, parse_state_query, selector
+from shared.replies import HoldReleased, JournalStats, RefusalCode, SpotAction, encode_items
 from shared.site import Site
 
 __all__ = ["STATE_TOPICS", "ParkingService"]
@@ -240,19 +241,21 @@ class ParkingService:
         await self._commit(changes, records, cursors)
         return changes
 
-    def journal_stats(self) -> dict[str, object]:
+    def journal_stats(self) -> JournalStats:
         """The journal cursors, what recovery did, and the database writer's state."""
         f = self.follower
-        return {
-            "cursors": [c.__dict__ for c in f.cursors()],
-            "recovered": f.recovered,
-            "unrecoverable": f.unrecoverable,
-            "duplicates": f.duplicates,
-            "epoch_changes": f.epoch_changes,
-            "applied": self.counters["entries_applied"],
-            "live_gateways": sorted(self.live_gateways),
-            "writer": self.writer.stats(),
-        }
+        return JournalStats.model_validate(
+            {
+                "cursors": [vars(c) for c in f.cursors()],
+                "recovered": f.recovered,
+                "unrecoverable": f.unrecoverable,
+                "duplicates": f.duplicates,
+                "epoch_changes": f.epoch_changes,
+                "applied": self.counters["entries_applied"],
+                "live_gateways": sorted(self.live_gateways),
+                "writer": self.writer.stats(),
+            }
+        )
 
     async def recover(self) -> None:
         """Ask the gateways' journals for every gap that is due (until none is)."""
@@ -377,23 +380,24 @@ class ParkingService:
         now = self.clock_ms()
         vehicle = p.get("vehicle")
         if vehicle is None:
-            raise QueryRefused(b'{"error": "vehicle is required"}')
+            raise refused(RefusalCode.INVALID, "vehicle is required")
         if p.get("release") in ("1", "true"):
-            self.guidance.release(vehicle)
-            return b'{"released": true}'
+            released = self.guidance.release(vehicle) is not None
+            return encode(HoldReleased(vehicle=vehicle, released=released))
         if "x" in p and "y" in p:
             try:
                 x, y = float(p["x"]), float(p["y"])
                 heading = float(p["heading"]) if "heading" in p else None
             except ValueError as exc:
-                raise QueryRefused(b'{"error": "x, y and heading must be numbers"}') from exc
+                detail = "x, y and heading must be numbers"
+                raise refused(RefusalCode.INVALID, detail) from exc
             g = self.guidance.guide(vehicle, x, y, heading, now)
         elif (est := self.latest(vehicle)) is not None:
             g = self.guidance.guide_estimate(est, now)
         else:
-            raise QueryRefused(b'{"error": "no track for this vehicle"}')
+            raise refused(RefusalCode.NOT_FOUND, "no track for this vehicle")
         if g is None:
-            raise QueryRefused(b'{"error": "no free spot"}')
+            raise refused(RefusalCode.CONFLICT, "no free spot")
         frame = self.site.frame
         lat, lon = frame.to_wgs84(g.route_xy[:, 0], g.route_xy[:, 1])
         slat, slon = frame.to_wgs84(g.spot_x_m, g.spot_y_m)
@@ -421,16 +425,16 @@ class ParkingService:
             try:
                 body = orjson.loads(query.payload)
             except orjson.JSONDecodeError as exc:
-                raise QueryRefused(b'{"error": "payload must be a JSON object"}') from exc
+                raise refused(RefusalCode.INVALID, "payload must be a JSON object") from exc
             if not isinstance(body, dict):
-                raise QueryRefused(b'{"error": "payload must be a JSON object"}')
+                raise refused(RefusalCode.INVALID, "payload must be a JSON object")
             p.update(body)
         action, spot = p.get("action"), str(p.get("spot", ""))
         actor, reason = str(p.get("actor", "")), str(p.get("reason", ""))[:500]
         if action not in ("close", "reopen"):
-            raise QueryRefused(b'{"error": "action must be close or reopen"}')
+            raise refused(RefusalCode.INVALID, "action must be close or reopen")
         if not actor:
-            raise QueryRefused(b'{"error": "actor is required"}')
+            raise refused(RefusalCode.INVALID, "actor is required")
         now = self.clock_ms()
         if spot not in self.book.spot_zones():
             result = "unknown_spot"
@@ -444,18 +448,20 @@ class ParkingService:
         self.writer.submit(lambda s: record_audit(s, self.site.id, record))
         self.counters[f"operator_{action}_{result}"] += 1
         if result == "unknown_spot":
-            raise QueryRefused(b'{"error": "unknown spot"}')
+            raise refused(RefusalCode.NOT_FOUND, "unknown spot")
         await self._commit(changes)
-        return orjson.dumps(
-            {
-                "spot": spot,
-                "status": str(self.book.state(spot)),
-                "result": result,
-                "ts_ms": now,
-                "actor": actor,
-                "action": action,
-                "reason": reason,
-            }
+        return encode(
+            SpotAction.model_validate(
+                {
+                    "spot": spot,
+                    "status": str(self.book.state(spot)),
+                    "result": result,
+                    "ts_ms": now,
+                    "actor": actor,
+                    "action": action,
+                    "reason": reason,
+                }
+            )
         )
 
     # -- current state ------------------------------------------------------------------
@@ -467,11 +473,11 @@ class ParkingService:
             try:
                 _, asked, item = parse_state_query(query.key)
             except KeySpaceError as exc:
-                raise QueryRefused(b'{"error": "not a state query key"}') from exc
+                raise refused(RefusalCode.INVALID, "not a state query key") from exc
             if asked != topic:
-                raise QueryRefused(b'{"error": "unknown state topic"}')
+                raise refused(RefusalCode.NOT_FOUND, "unknown state topic")
             items = await handler(self, StateQuery(item, query.params, self.clock_ms()))
-            return orjson.dumps(items)
+            return encode_items(items)
 
         return answer
 
@@ -551,7 +557,10 @@ class ParkingService:
                 await asyncio.sleep(1.0)
                 await self.housekeeping()
         finally:
-            log.info("final stats", extra={**self.counters, **self.journal_stats()})
+            log.info(
+                "final stats",
+                extra={**self.counters, **self.journal_stats().model_dump(mode="json")},
+            )
             for t in tasks:
                 t.cancel()
                 with contextlib.suppress(asyncio.CancelledError):

@@ -7,6 +7,7 @@ from services.parking.occupancy import OccupancyBook, SensorHealth, SpotChange
 from services.parking.panels import PanelBoard
 from services.parking.zones import ZoneCounter
 from shared.contracts import PanelState, SpotState, ZoneState
+from shared.replies import SensorItem, SiteSummary, SpotItem
 
 __all__ = ["panel_state", "sensor_item", "site_item", "spot_item", "spot_state", "zone_state"]
 
@@ -59,47 +60,51 @@ def panel_state(panels: PanelBoard, zones: ZoneCounter, panel: str, now_ms: int)
     )
 
 
-def spot_item(book: OccupancyBook, spot: str, status: str, ts_ms: int | None) -> dict[str, object]:
+def spot_item(book: OccupancyBook, spot: str, status: str, ts_ms: int | None) -> SpotItem:
     """A spot as the ``spots`` topic lists it."""
-    return {"spot": spot, "zone": book.zone_of(spot), "status": status, "ts_ms": ts_ms}
+    return SpotItem.model_validate(
+        {"spot": spot, "zone": book.zone_of(spot), "status": status, "ts_ms": ts_ms}
+    )
 
 
-def sensor_item(h: SensorHealth, low_battery_v: float) -> dict[str, object]:
+def sensor_item(h: SensorHealth, low_battery_v: float) -> SensorItem:
     """A sensor's health as the ``sensors`` topic lists it."""
     low = h.battery_v is not None and h.battery_v < low_battery_v
-    return {
-        "sensor": h.sensor,
-        "spot": h.spot,
-        "last_seq": h.last_seq,
-        "last_seen_ms": h.last_ts_ms,
-        "battery_v": h.battery_v,
-        "low_battery": low,
-        "silent": h.silent,
-        "reports": h.reports,
-        "duplicates": h.duplicates,
-        "stale": h.stale,
-        "missed": h.missed,
-        "restarts": h.restarts,
-    }
+    return SensorItem(
+        sensor=h.sensor,
+        spot=h.spot,
+        last_seq=h.last_seq,
+        last_seen_ms=h.last_ts_ms,
+        battery_v=h.battery_v,
+        low_battery=low,
+        silent=h.silent,
+        reports=h.reports,
+        duplicates=h.duplicates,
+        stale=h.stale,
+        missed=h.missed,
+        restarts=h.restarts,
+    )
 
 
 def site_item(
     zones: ZoneCounter, site: str, name: str, now_ms: int, *, vehicles: int, holds: int
-) -> dict[str, object]:
+) -> SiteSummary:
     """The site-wide counts as the ``site`` topic gives them."""
     c = zones.site(now_ms)
-    return {
-        "site": site,
-        "name": name,
-        "total": c.total,
-        "free": c.free,
-        "occupied": c.occupied,
-        "unknown": c.unknown,
-        "closed": c.closed,
-        "occupancy": c.occupancy,
-        "status": str(c.status),
-        "trend": str(c.trend),
-        "ts_ms": now_ms,
-        "vehicles": vehicles,
-        "holds": holds,
-    }
+    return SiteSummary.model_validate(
+        {
+            "site": site,
+            "name": name,
+            "total": c.total,
+            "free": c.free,
+            "occupied": c.occupied,
+            "unknown": c.unknown,
+            "closed": c.closed,
+            "occupancy": c.occupancy,
+            "status": str(c.status),
+            "trend": str(c.trend),
+            "ts_ms": now_ms,
+            "vehicles": vehicles,
+            "holds": holds,
+        }
+    )

@@ -40,8 +40,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import orjson
-
 from services.runtime.bus import Bus, LivelinessEvent, Query, Sample, Subscription, Token
 from services.tracking.ownership import Candidate, Claim
 from services.tracking.snapshot import (
@@ -391,8 +389,10 @@ class TrackingService:
         }
 
     async def on_stats(self, query: Query) -> bytes:
-        """``.../query/state/tracking/<instance>``: ``stats()`` as JSON."""
-        return orjson.dumps([self.stats()])
+        """``.../query/state/tracking/<instance>``: ``stats()`` as a ``TrackingStats``."""
+        from shared.replies import TrackingStats, encode_items
+
+        return encode_items([TrackingStats.model_validate(self.stats())])
 
     # -- the loop ------------------------------------------------------------------------
 

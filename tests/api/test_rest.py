@@ -77,9 +77,15 @@ async def test_site_zones_spots_sensors(tmp_path: Path) -> None:
         box = f"{one['lon'] - 1e-6},{one['lat'] - 1e-6},{one['lon'] + 1e-6},{one['lat'] + 1e-6}"
         boxed = (await c.get("/api/v1/spots", params={"bbox": box}, headers=op)).json()
         assert [x["spot"] for x in boxed] == [one["spot"]]
+        # a malformed box is refused by the schema; every well-formed one is answered
         assert (
             await c.get("/api/v1/spots", params={"bbox": "1,2,3"}, headers=op)
-        ).status_code == 400
+        ).status_code == 422
+        wrapped = f"{one['lon'] - 1e-6},{one['lat'] - 1e-6},{one['lon'] - 2e-6},{one['lat'] + 1e-6}"
+        across = (await c.get("/api/v1/spots", params={"bbox": wrapped}, headers=op)).json()
+        assert one["spot"] in [x["spot"] for x in across]  # west > east: round the antimeridian
+        flat = f"{one['lon'] - 1e-6},{one['lat'] + 1e-6},{one['lon'] + 1e-6},{one['lat'] - 1e-6}"
+        assert (await c.get("/api/v1/spots", params={"bbox": flat}, headers=op)).json() == []
         assert (await c.get(f"/api/v1/spots/{one['spot']}", headers=op)).json() == one
         sensors = (await c.get("/api/v1/sensors", headers=op)).json()
         assert len(sensors) == 20 and not any(x["silent"] for x in sensors)
@@ -113,10 +119,11 @@ async def test_vehicles_history_guidance_and_release(tmp_path: Path) -> None:
             )
         ).json()
         assert [p["ts_ms"] for p in hist["points"]] == [now - 6000, now - 4000, now - 2000]
-        bad = await c.get(
+        # since after until: an empty range (schema-valid, so not refused)
+        empty = await c.get(
             "/api/v1/vehicles/car-1/history", params={"since_ms": now, "until_ms": 1}, headers=op
         )
-        assert bad.status_code == 400
+        assert empty.status_code == 200 and empty.json()["points"] == []
         driver = s.driver("car-1")
         g = await c.post("/api/v1/vehicles/car-1/guidance", headers=driver)
         assert g.status_code == 200, g.text

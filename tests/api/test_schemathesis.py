@@ -1,8 +1,9 @@
-"""Schemathesis against the published OpenAPI spec: generated requests, 0 server errors.
+"""Schemathesis against the published OpenAPI spec: every check, on generated requests.
 
 The API runs on a real uvicorn server in a background thread, with the parking service and
 the gateway behind it on the in-memory bus; every operation is called as an operator (who
-may call them all) with what Hypothesis generates from the spec.
+may call them all) with what Hypothesis generates from the spec, derandomized and with a
+fixed number of examples per operation so that it runs the same way every time.
 """
 
 from __future__ import annotations
@@ -17,7 +18,6 @@ import pytest
 import schemathesis
 import uvicorn
 from hypothesis import HealthCheck, settings
-from schemathesis.checks import not_a_server_error
 
 from tests.api.conftest import KEYS, SITE, occupancy, stack
 
@@ -98,7 +98,5 @@ schema = schemathesis.pytest.from_fixture("api_schema")
     suppress_health_check=list(HealthCheck),
     derandomize=True,
 )
-def test_no_server_errors(case: schemathesis.Case, api_server: Server) -> None:
-    case.call_and_validate(
-        base_url=api_server.url, headers=api_server.headers, checks=[not_a_server_error]
-    )
+def test_the_api_keeps_its_contract(case: schemathesis.Case, api_server: Server) -> None:
+    case.call_and_validate(base_url=api_server.url, headers=api_server.headers)

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from shared import contracts
+from shared import contracts, replies
 from shared.contracts import (
     ContractError,
     GroundTruth,
@@ -36,6 +36,18 @@ CONTRACTS = [
     contracts.OccupancyEntry,
     contracts.JournalHead,
     contracts.JournalPage,
+    # query replies
+    replies.Refusal,
+    replies.SpotItem,
+    replies.SensorItem,
+    replies.HistoryPoint,
+    replies.AuditEntry,
+    replies.SpotAction,
+    replies.HoldReleased,
+    replies.SiteSummary,
+    replies.JournalStats,
+    replies.RejectStats,
+    replies.TrackingStats,
 ]
 
 FIRMWARE_RSSI = (
@@ -136,3 +148,60 @@ def test_the_schema_version_is_the_integer_1_as_sent(version: str) -> None:
         with pytest.raises(ContractError) as err:
             decode(kind, payload)
         assert err.value.reason == "schema" and "v" in err.value.detail
+
+
+@given(st.text(max_size=80) | ids)
+def test_one_identifier_rule(value: str) -> None:
+    """``is_identifier`` and the ``Identifier`` field agree; an identifier is a key chunk."""
+    from pydantic import TypeAdapter, ValidationError
+
+    from shared.ids import Identifier, is_identifier
+    from shared.keys import check_chunk
+
+    try:
+        TypeAdapter(Identifier).validate_python(value)
+        valid = True
+    except ValidationError:
+        valid = False
+    assert is_identifier(value) == valid
+    if valid:
+        assert check_chunk(value) == value
+
+
+def test_a_refusal_carries_a_code() -> None:
+    payload = replies.refusal(replies.RefusalCode.NOT_FOUND, "unknown zone")
+    got = decode(replies.Refusal, payload)
+    assert (got.code, got.detail) == (replies.RefusalCode.NOT_FOUND, "unknown zone")
+    # an error reply that is not a refusal (a handler that failed) reads as unavailable
+    other = replies.decode_refusal(b"handler failed: KeyError")
+    assert other.code == replies.RefusalCode.UNAVAILABLE and "KeyError" in other.detail
+    with pytest.raises(ContractError):
+        decode(replies.Refusal, b'{"v": 1, "code": "teapot", "detail": "x"}')
+
+
+def test_state_replies_are_lists_of_items() -> None:
+    item = replies.SpotItem(spot="A01", zone="Z1", status="free", ts_ms=None)
+    payload = replies.encode_items([item, item])
+    assert replies.decode_items(replies.SpotItem, payload) == (item, item)
+    with pytest.raises(ContractError) as err:
+        replies.decode_items(replies.SpotItem, b'{"spot": "A01"}')
+    assert err.value.reason == "not_a_list"
+
+
+def test_tracking_stats_take_numeric_counters_only() -> None:
+    base = {
+        "instance": "tracking-0",
+        "candidate": "c1",
+        "role": "owner",
+        "shards": [0],
+        "owned": [0],
+        "standing_by": [],
+        "snapshot_age_ms": {"0": 12},
+        "tracks": 3,
+        "buffered": 0,
+        "dropped_queue_full": 0,
+    }
+    stats = replies.TrackingStats.model_validate({**base, "estimates": 7})
+    assert stats.model_dump()["estimates"] == 7
+    with pytest.raises(Exception, match="estimates"):
+        replies.TrackingStats.model_validate({**base, "estimates": "seven"})

@@ -17,6 +17,7 @@ from services.parking.service import ParkingService
 from services.runtime.bus import MemoryBus, MemoryNetwork
 from shared.contracts import GuidanceAnswer, PanelState, SpotState, ZoneState, decode
 from shared.keys import SiteKeys, selector
+from shared.replies import Refusal, RefusalCode
 from shared.site import load_site
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -195,7 +196,7 @@ def test_operator_actions_state_topics_and_history(engine: Engine) -> None:
         ]
         # state topics, and one item of each
         (spot,) = await state("spots", "A01")
-        assert spot == {"spot": "A01", "zone": "Z1", "status": "free", "ts_ms": now[0]}
+        assert spot == {"v": 1, "spot": "A01", "zone": "Z1", "status": "free", "ts_ms": now[0]}
         (sensor,) = await state("sensors", "S01")
         assert sensor["battery_v"] == 3.1 and not sensor["silent"] and sensor["reports"] == 1
         assert len(await state("sensors")) == len(SITE.sensors)
@@ -229,5 +230,51 @@ def test_building_the_service_leaves_the_database_alone_until_it_starts(engine: 
         with Session(engine) as s:
             assert s.scalar(select(func.count()).select_from(SpotRow)) == len(SITE.sensors)
         await svc.writer.close()
+
+    asyncio.run(scenario())
+
+
+def test_refusals_carry_a_code_not_text(engine: Engine) -> None:
+    """What a caller acts on is the code: unknown items are not_found, bad parameters
+    invalid, a guidance with no free spot a conflict."""
+
+    async def scenario() -> None:
+        net = MemoryNetwork()
+        client = MemoryBus(net)
+        keys = SiteKeys(SITE.id)
+        svc = ParkingService(SITE, MemoryBus(net), engine, clock_ms=lambda: NOW)
+        task = asyncio.create_task(svc.run())
+        await asyncio.sleep(0)
+
+        async def refusal(sel: str) -> Refusal:
+            (reply,) = await client.query(sel)
+            assert reply.error
+            return decode(Refusal, reply.payload)
+
+        cases = {
+            keys.state("zones", "Z9"): RefusalCode.NOT_FOUND,
+            keys.state("spots", "NOPE"): RefusalCode.NOT_FOUND,
+            keys.state("panels", "P9"): RefusalCode.NOT_FOUND,
+            keys.state("sensors", "S99"): RefusalCode.NOT_FOUND,
+            selector(keys.state("audit"), {"limit": "many"}): RefusalCode.INVALID,
+            keys.state("history"): RefusalCode.INVALID,
+            keys.guidance(): RefusalCode.INVALID,
+            selector(keys.guidance(), {"vehicle": "car-404"}): RefusalCode.NOT_FOUND,
+            selector(keys.guidance(), {"vehicle": "car-1", "x": 1, "y": 2}): (
+                RefusalCode.CONFLICT  # no spot is known free yet
+            ),
+            selector(keys.operator(), {"action": "paint", "spot": "A01", "actor": "a"}): (
+                RefusalCode.INVALID
+            ),
+            selector(keys.operator(), {"action": "close", "spot": "NOPE", "actor": "a"}): (
+                RefusalCode.NOT_FOUND
+            ),
+        }
+        for sel, code in cases.items():
+            got = await refusal(sel)
+            assert (got.code, bool(got.detail)) == (code, True), sel
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
 
     asyncio.run(scenario())
