@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -34,6 +34,12 @@ __all__ = [
 SpotStatus = Literal["free", "occupied", "unknown", "closed"]
 ZoneStatus = Literal["spacesAvailable", "almostFull", "full"]
 Trend = Literal["increasing", "decreasing", "stable"]
+
+
+# fixed-length number arrays, described as arrays of numbers with a length: what every
+# OpenAPI tool reads alike (nested tuples become nested prefixItems, which some do not)
+Pair = Annotated[list[float], Field(min_length=2, max_length=2)]
+Triple = Annotated[list[int | float], Field(min_length=3, max_length=3)]
 
 
 def _examples(*items: dict[str, Any]) -> ConfigDict:
@@ -187,8 +193,9 @@ class SensorOut(BaseModel):
 class VehicleOut(TrackEstimate):
     """A vehicle's latest estimate, with the radius holding its position at 95 %."""
 
+    cov_xy_m2: Annotated[list[Pair], Field(min_length=2, max_length=2)]  # type: ignore[assignment]
     confidence_radius_m: float = Field(description="95 % radius of the position")
-    trail: list[tuple[int, float, float]] = Field(
+    trail: list[Triple] = Field(
         default_factory=list, description="Recent [ts_ms, lat, lon], oldest first"
     )
     model_config = _examples(
@@ -267,7 +274,7 @@ class GuidanceOut(BaseModel):
     spot_lon: float
     distance_m: float
     eta_s: float
-    route: list[tuple[float, float]] = Field(description="Route polyline, [lat, lon] points")
+    route: list[Pair] = Field(description="Route polyline, [lat, lon] points")
     roads: list[str]
     hold_expires_ms: int | None
     model_config = _examples(

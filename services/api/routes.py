@@ -68,7 +68,11 @@ NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"model": ErrorOut, "descript
 # a bounding box: four decimal numbers (degrees), west,south,east,north
 BBOX_PATTERN = r"^\s*-?\d+(\.\d+)?\s*(,\s*-?\d+(\.\d+)?\s*){3}$"
 
-auth_router = APIRouter(prefix="/api/v1/auth", tags=["auth"])
+auth_router = APIRouter(
+    prefix="/api/v1/auth",
+    tags=["auth"],
+    responses={400: {"model": ErrorOut, "description": "The body cannot be parsed"}},
+)
 api_router = APIRouter(prefix="/api/v1", responses=ERRORS)
 standards_router = APIRouter(tags=["standards"], responses=ERRORS)
 ops_router = APIRouter(tags=["operations"])
@@ -390,7 +394,7 @@ async def guidance(parking: ParkingDep, vehicle: Id, _: VehicleReader) -> Guidan
         spot_lon=g.spot_lon,
         distance_m=g.distance_m,
         eta_s=g.eta_s,
-        route=list(g.route_latlon),
+        route=[list(p) for p in g.route_latlon],
         roads=list(g.roads),
         hold_expires_ms=g.hold_expires_ms,
     )
