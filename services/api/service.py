@@ -50,6 +50,9 @@ class ApiService:
             timeout_graceful_shutdown=5,
         )
 
+    async def start(self) -> None:
+        """Nothing to restore before serving (the service runner's start step)."""
+
     async def run(self) -> None:
         """Serve until cancelled; then shut the server down gracefully."""
         server = _EmbeddedServer(self.config)

@@ -6,17 +6,20 @@
 2. the site loaded from ``settings.site`` (a refusal names the feature and field; exit
    status 2, nothing opened);
 3. the bus opened, waiting for the router (``open_bus``, below);
-4. the service built on it, ``build(site, bus)``, and its health token declared:
-   ``alive/<name>/<settings.instance>``, held as long as the process is up, whatever role
-   the instance has (a tracking standby holds one too);
-5. ``service.run()`` until it returns or a stop signal (SIGINT, SIGTERM) comes; meanwhile
+4. the service built on it, ``build(site, bus)``, and started: ``await service.start()``
+   restores what it needs (a database, a snapshot) and returns when it can serve;
+5. its health token declared, ``alive/<name>/<settings.instance>``: held from then on as
+   long as the process is up, whatever role the instance has (a tracking standby holds
+   one too), so that a token means a service that answers;
+6. ``service.run()`` until it returns or a stop signal (SIGINT, SIGTERM) comes; meanwhile
    ``service.stats()`` is logged every ``settings.stats_interval_s``;
-6. a graceful stop: ``run()`` is cancelled (its ``finally`` blocks clean up), the final
+7. a graceful stop: ``run()`` is cancelled (its ``finally`` blocks clean up), the final
    stats are logged, the token is withdrawn and the bus closed. Exit status 0, or 1 when
    the service failed.
 
-A service is anything with ``async run()`` and ``stats()`` (the ``Service`` protocol); its
-constructor only stores what it is given: start-up work belongs in ``run()``.
+A service is anything with ``async start()``, ``async run()`` and ``stats()`` (the
+``Service`` protocol); its constructor only stores what it is given: start-up work belongs
+in ``start()``.
 
 A service started before its router waits for it: ``open_bus`` tries to open the
 session again (each attempt waits up to the bus's ``open_timeout_s``, a warning logged
@@ -49,6 +52,10 @@ __all__ = ["Service", "open_bus", "run_service", "serve"]
 
 class Service(Protocol):
     """A Parkwise service, built on an open bus and run until it is cancelled."""
+
+    async def start(self) -> None:
+        """Get ready to serve (restore state); idempotent. ``run()`` calls it too."""
+        ...
 
     async def run(self) -> None:
         """Serve until cancelled (or until there is nothing left to serve)."""
@@ -162,6 +169,7 @@ def run_service(
         service = build(site, bus)
         stats = asyncio.create_task(_log_stats(service, settings.stats_interval_s, log))
         try:
+            await service.start()
             with bus.declare_token(token_key):
                 await service.run()
         finally:

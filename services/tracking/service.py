@@ -39,8 +39,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import orjson
-
 from services.runtime.bus import Bus, LivelinessEvent, Query, Sample, Subscription, Token
 from services.runtime.clock import wall_ms
 from services.tracking.ownership import Candidate, Claim
@@ -402,8 +400,10 @@ class TrackingService:
         }
 
     async def on_stats(self, query: Query) -> bytes:
-        """``.../query/state/tracking/<instance>``: ``stats()`` as JSON."""
-        return orjson.dumps([self.stats()])
+        """``.../query/state/tracking/<instance>``: ``stats()`` as a ``TrackingStats``."""
+        from shared.replies import TrackingStats, encode_items
+
+        return encode_items([TrackingStats.model_validate(self.stats())])
 
     # -- the loop ------------------------------------------------------------------------
 
@@ -455,6 +455,9 @@ class TrackingService:
             else:
                 sh.batch.clear()
                 self._trim(sh, now)
+
+    async def start(self) -> None:
+        """Nothing to restore before serving (the service runner's start step)."""
 
     async def run(self) -> None:
         """Serve until cancelled."""
