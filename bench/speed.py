@@ -27,10 +27,9 @@ from services.console import phase
 from services.tracking.filters.imm import BatchedIMM
 from services.tracking.filters.models import IMMParams, ct_transition_batch
 from services.tracking.filters.reference import ReferenceBank
+from shared.arrays import FloatArray
 
 __all__ = ["TurningScenario", "make_turning_scenario", "run"]
-
-FloatArray = npt.NDArray[np.float64]
 
 
 @dataclass(frozen=True)

@@ -33,15 +33,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 import orjson
 
+from shared.arrays import FloatArray, IntArray
 from shared.site import LocalFrame
 
 __all__ = ["FIELD_CHANNEL", "generate_grid", "generate_grid_for_spots", "write_site"]
 
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.int64]
 
 FIELD_CHANNEL: dict[str, float] = {
     "p0_dbm": -40.0,

@@ -41,14 +41,13 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
 
+from shared.arrays import FloatArray, IntArray, StrArray
+
 if TYPE_CHECKING:
     from shared.site import Site
 
 __all__ = ["BRUTE_FORCE_SEGMENTS", "Projection", "RoadNetwork", "project_on_line"]
 
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.intp]
-StrArray = npt.NDArray[np.str_]
 
 BRUTE_FORCE_SEGMENTS = 64
 

@@ -25,10 +25,11 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-import numpy.typing as npt
 import orjson
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from pyproj import Transformer
+
+from shared.arrays import FloatArray
 
 __all__ = [
     "Channel",
@@ -44,7 +45,6 @@ __all__ = [
     "parse_site",
 ]
 
-FloatArray = npt.NDArray[np.float64]
 Arrow = Literal["left", "right", "straight"]
 
 

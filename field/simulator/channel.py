@@ -57,6 +57,7 @@ from scipy.spatial import cKDTree
 from scipy.special import digamma, polygamma
 from scipy.stats import chi2, ncx2, poisson
 
+from shared.arrays import FloatArray, IntArray
 from shared.site import Site
 
 __all__ = [
@@ -68,8 +69,6 @@ __all__ = [
     "survey",
 ]
 
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.int64]
 Fading = Literal["none", "rician", "rayleigh"]
 
 _DB = 10.0 / math.log(10.0)

@@ -36,7 +36,6 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
-import numpy.typing as npt
 import orjson
 from pydantic import BaseModel
 
@@ -48,6 +47,7 @@ from field.simulator.trajectory import (
     random_route,
     route_trajectory,
 )
+from shared.arrays import FloatArray, IntArray
 from shared.contracts import GroundTruth, RssiReport
 from shared.site import Site
 
@@ -67,8 +67,6 @@ __all__ = [
     "simulate_payloads",
 ]
 
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.int64]
 Kind = Literal["rssi", "truth"]
 
 DEFAULT_START_MS = 1_765_533_600_000  # 2025-12-12T10:00:00Z

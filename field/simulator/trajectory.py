@@ -58,6 +58,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from shared.arrays import BoolArray, FloatArray, IntArray
 from shared.site import Site
 
 __all__ = [
@@ -73,9 +74,6 @@ __all__ = [
     "urban_trajectory",
 ]
 
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.int64]
-BoolArray = npt.NDArray[np.bool_]
 
 _EPS_T = 1e-9  # s: shorter phases are dropped
 _EPS_S = 1e-9  # m: shorter pieces are dropped

@@ -47,6 +47,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
+from shared.arrays import FloatArray, IntArray
 from shared.roads import RoadNetwork
 
 if TYPE_CHECKING:
@@ -54,9 +55,7 @@ if TYPE_CHECKING:
 
 __all__ = ["GuidanceConfig", "Kerb", "RoadGraph", "RoadSpec", "Start"]
 
-FloatArray = npt.NDArray[np.float64]
 Float32Array = npt.NDArray[np.float32]
-IntArray = npt.NDArray[np.intp]
 Kerb = Literal["any", "right"]
 
 

@@ -43,10 +43,10 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-import numpy.typing as npt
 
 from services.parking.graph import GuidanceConfig, RoadGraph, Start
 from services.parking.occupancy import SpotChange, SpotState
+from shared.arrays import FloatArray, IntArray
 
 if TYPE_CHECKING:
     from shared.contracts import TrackEstimate
@@ -62,9 +62,6 @@ __all__ = [
     "SpotSite",
     "heading_from_velocity",
 ]
-
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.intp]
 
 
 @dataclass(frozen=True, slots=True)
