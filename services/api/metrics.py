@@ -14,8 +14,14 @@ class ApiMetrics:
     service's recovery state (database backlog and outages, journal gaps)."""
 
     def __init__(self) -> None:
-        self.registry = CollectorRegistry()
-        r = self.registry
+        self.registry = r = CollectorRegistry()
+
+        def counter(name: str, doc: str, *labels: str) -> Counter:
+            return Counter(f"parkwise_{name}", doc, labels, registry=r)
+
+        def gauge(name: str, doc: str, *labels: str) -> Gauge:
+            return Gauge(f"parkwise_{name}", doc, labels, registry=r)
+
         self.request_seconds = Histogram(
             "parkwise_api_request_seconds",
             "HTTP request latency by route template, method and status",
@@ -23,72 +29,54 @@ class ApiMetrics:
             buckets=(0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5),
             registry=r,
         )
-        self.ws_clients = Gauge(
-            "parkwise_api_ws_clients", "Connected WebSocket clients by role", ["role"], registry=r
+        self.ws_clients = gauge("api_ws_clients", "Connected WebSocket clients by role", "role")
+        self.ws_frames_sent = counter(
+            "api_ws_frames_sent_total", "Frames sent to WebSocket clients"
         )
-        self.ws_frames_sent = Counter(
-            "parkwise_api_ws_frames_sent_total", "Frames sent to WebSocket clients", registry=r
+        self.ws_frames_dropped = counter(
+            "api_ws_frames_dropped_total", "Frames dropped from full client queues (oldest first)"
         )
-        self.ws_frames_dropped = Counter(
-            "parkwise_api_ws_frames_dropped_total",
-            "Frames dropped from full client queues (oldest first)",
-            registry=r,
+        self.bus_in = counter(
+            "api_bus_messages_in_total", "Bus publications received, by kind", "kind"
         )
-        self.bus_in = Counter(
-            "parkwise_api_bus_messages_in_total",
-            "Bus publications received, by kind",
-            ["kind"],
-            registry=r,
-        )
-        self.bus_bad = Counter(
-            "parkwise_api_bus_messages_bad_total",
+        self.bus_bad = counter(
+            "api_bus_messages_bad_total",
             "Bus publications received that were not valid JSON objects, by kind",
-            ["kind"],
-            registry=r,
+            "kind",
         )
-        self.bus_queries = Counter(
-            "parkwise_api_bus_queries_total",
+        self.bus_queries = counter(
+            "api_bus_queries_total",
             "Queries sent on the bus, by topic and outcome",
-            ["topic", "outcome"],
-            registry=r,
+            "topic",
+            "outcome",
         )
         # the parking service's recovery state, asked of it at each scrape
-        self.parking_up = Gauge(
-            "parkwise_parking_up", "Whether the parking service answered this scrape", registry=r
+        self.parking_up = gauge("parking_up", "Whether the parking service answered this scrape")
+        self.writer_backlog = gauge(
+            "parking_db_backlog", "Database writes the parking service holds, not yet committed"
         )
-        self.writer_backlog = Gauge(
-            "parkwise_parking_db_backlog",
-            "Database writes the parking service holds, not yet committed",
-            registry=r,
+        self.db_down = gauge(
+            "parking_db_down", "Whether the parking service cannot reach its database right now"
         )
-        self.db_down = Gauge(
-            "parkwise_parking_db_down",
-            "Whether the parking service cannot reach its database right now",
-            registry=r,
+        self.db_outages = gauge(
+            "parking_db_outages", "Database outages the parking service waited out since it started"
         )
-        self.db_outages = Gauge(
-            "parkwise_parking_db_outages",
-            "Database outages the parking service waited out since it started",
-            registry=r,
-        )
-        self.journal = Gauge(
-            "parkwise_parking_journal_entries",
+        self.journal = gauge(
+            "parking_journal_entries",
             "Occupancy journal entries since the parking service started, by outcome"
             " (recovered after a gap, unrecoverable, duplicate)",
-            ["outcome"],
-            registry=r,
+            "outcome",
         )
-        self.journal_lag = Gauge(
-            "parkwise_parking_journal_lag",
+        self.journal_lag = gauge(
+            "parking_journal_lag",
             "Entries a gateway's journal holds that the parking service has not applied yet",
-            ["gateway"],
-            registry=r,
+            "gateway",
         )
-        self.rejects = Counter(
-            "parkwise_api_field_rejects_total",
+        self.rejects = counter(
+            "api_field_rejects_total",
             "Refused field messages seen on the bus, by kind and reason",
-            ["kind", "reason"],
-            registry=r,
+            "kind",
+            "reason",
         )
 
     def set_parking(self, journal: dict[str, Any] | None) -> None:

@@ -14,22 +14,20 @@ not an argon2 hash: a city deployment cannot run on defaults by accident.
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Literal
 
-from pydantic import Field, SecretStr, field_validator, model_validator
-from pydantic_settings import NoDecode, SettingsConfigDict
+from pydantic import Field, SecretStr, model_validator
+from pydantic_settings import SettingsConfigDict
 
-from services.runtime.settings import ServiceSettings
+from services.runtime.settings import ServiceSettings, StrList
 
 __all__ = ["DEV_OPERATOR", "DEV_PASSWORD", "DEV_SECRET", "ApiSettings"]
 
 DEV_SECRET = "parkwise-development-secret-do-not-use-in-production"
 DEV_OPERATOR = "operator"
 DEV_PASSWORD = "parkwise"
-Origins = Annotated[list[str], NoDecode]
 WEB_DIST = Path(__file__).resolve().parents[2] / "web" / "dist"
 
 
@@ -59,7 +57,7 @@ class ApiSettings(ServiceSettings):
     )
     operator_token_ttl_s: int = Field(default=8 * 3600, ge=60, le=7 * 86400)
     driver_token_ttl_s: int = Field(default=12 * 3600, ge=60, le=30 * 86400)
-    cors_origins: Origins = Field(default_factory=list)
+    cors_origins: StrList = Field(default_factory=list)
     max_body_bytes: int = Field(default=64 * 1024, ge=1024, le=16 * 1024 * 1024)
     ws_queue: int = Field(default=256, ge=1, le=100_000, description="frames kept per client")
     ws_heartbeat_s: float = Field(default=15.0, gt=0, le=600)
@@ -74,16 +72,6 @@ class ApiSettings(ServiceSettings):
         default_factory=_built_web_clients, description="web clients to serve at / (built ones)"
     )
     tile_url: str | None = Field(default=None, description="map tile URL template (optional)")
-
-    @field_validator("cors_origins", mode="before")
-    @classmethod
-    def _split_origins(cls, value: object) -> object:
-        if isinstance(value, str):
-            text = value.strip()
-            if text.startswith("["):
-                return json.loads(text)
-            return [part.strip() for part in text.split(",") if part.strip()]
-        return value
 
     @model_validator(mode="after")
     def _check_production(self) -> ApiSettings:
