@@ -356,7 +356,7 @@ def parking(
     migrate(engine)
 
     def build(s: Site, bus: Any, settings: ParkingSettings) -> ParkingService:
-        return ParkingService.from_settings(s, bus, engine, settings)
+        return ParkingService(s, bus, engine, settings)
 
     _run_service("parking", settings, build, connect)
 

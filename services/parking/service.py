@@ -106,16 +106,11 @@ class ParkingService:
         site: Site,
         bus: Bus,
         engine: Engine,
+        settings: ParkingSettings | None = None,
         *,
         clock_ms: Callable[[], int] = wall_ms,
-        history_interval_ms: int = 2_000,
-        history_retention_ms: int = 24 * 3_600_000,
-        low_battery_v: float = 2.7,
-        vehicle_max_age_ms: int = 120_000,
-        journal_grace_ms: int = 1_500,
-        journal_page: int = 5_000,
-        unreachable_after_ms: int = 5_000,
     ) -> None:
+        self.settings = settings = settings or ParkingSettings()
         self.site = site
         self.bus = bus
         self.db = engine
@@ -126,10 +121,7 @@ class ParkingService:
         self.via: dict[str, str] = {}  # sensor -> the gateway of its last accepted report
         self.spot_ms: dict[str, int] = {}  # spot -> the time of its last change
         self._written: dict[str, Cursor] = {}  # the cursors last queued for the database
-        self.journal_grace_ms = journal_grace_ms
-        self.follower = JournalFollower([], grace_ms=journal_grace_ms)
-        self.journal_page = journal_page
-        self.unreachable_after_ms = unreachable_after_ms
+        self.follower = JournalFollower([], grace_ms=settings.journal_grace_ms)
         self.live_gateways: set[str] = set()
         self._asked_ms: dict[str, int] = {}
         self._failing_since: dict[str, int] = {}
@@ -139,30 +131,12 @@ class ParkingService:
         self.guidance = GuidanceEngine.from_site(site, states=self.book.states())
         self.panels = PanelBoard.from_site(site)
         self.vehicles = VehicleBook(
-            self.counters, interval_ms=history_interval_ms, max_age_ms=vehicle_max_age_ms
+            self.counters,
+            interval_ms=settings.history_interval_ms,
+            max_age_ms=settings.vehicle_max_age_ms,
         )
-        self.history_retention_ms = history_retention_ms
-        self.low_battery_v = low_battery_v
         self._pruned_ms = 0
         self.started = False
-
-    @classmethod
-    def from_settings(
-        cls, site: Site, bus: Bus, engine: Engine, settings: ParkingSettings
-    ) -> ParkingService:
-        """The service ``settings`` describe (``services.parking.settings``)."""
-        return cls(
-            site,
-            bus,
-            engine,
-            history_interval_ms=settings.history_interval_ms,
-            history_retention_ms=settings.history_retention_ms,
-            low_battery_v=settings.low_battery_v,
-            vehicle_max_age_ms=settings.vehicle_max_age_ms,
-            journal_grace_ms=settings.journal_grace_ms,
-            journal_page=settings.journal_page,
-            unreachable_after_ms=settings.unreachable_after_ms,
-        )
 
     async def start(self) -> None:
         """Load the site into the database and restore the book, the sensors' gateways, the
@@ -184,7 +158,7 @@ class ParkingService:
         self.via = {r.record.sensor: r.via for r in sensors if r.via is not None}
         self.spot_ms = {spot: ms for spot, (_, ms) in stored.items() if ms > 0}
         self._written = {c.gateway: replace(c) for c in cursors}
-        self.follower = JournalFollower(cursors, grace_ms=self.journal_grace_ms)
+        self.follower = JournalFollower(cursors, grace_ms=self.settings.journal_grace_ms)
         self.zones = ZoneCounter.from_book(self.book, site_id=self.site.id)
         for spot, state in self.book.states().items():
             self.guidance.set_free(spot, state == SpotState.FREE)
@@ -283,7 +257,9 @@ class ParkingService:
     async def _recover_from(self, gateway: str, epoch: int, after: int) -> None:
         key = self.keys.journal_query(gateway)
         while True:
-            sel = selector(key, {"after": after, "epoch": epoch, "limit": self.journal_page})
+            sel = selector(
+                key, {"after": after, "epoch": epoch, "limit": self.settings.journal_page}
+            )
             page: JournalPage | None = None
             try:
                 for reply in await self.bus.query(sel):
@@ -297,7 +273,7 @@ class ParkingService:
             if page is None:
                 since = self._failing_since.setdefault(gateway, tick)
                 gone = gateway not in self.live_gateways
-                if gone and tick - since >= self.unreachable_after_ms:
+                if gone and tick - since >= self.settings.unreachable_after_ms:
                     await self.act(self.follower.unreachable(gateway), now)
                 return
             self._failing_since.pop(gateway, None)
@@ -374,7 +350,7 @@ class ParkingService:
             if points:
                 self.counters["history_points"] += write_track_points(s, self.site.id, points)
             if prune:
-                cut = now_ms - self.history_retention_ms
+                cut = now_ms - self.settings.history_retention_ms
                 self.counters["history_pruned"] += prune_track_points(s, self.site.id, cut)
 
         return self.writer.submit(write)

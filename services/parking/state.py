@@ -96,7 +96,7 @@ async def sensors(svc: ParkingService, q: StateQuery) -> Sequence[BaseModel]:
     if q.item is not None and q.item not in svc.site.sensor_index:
         raise refused(RefusalCode.NOT_FOUND, "unknown sensor")
     ids = tuple(x.id for x in svc.site.sensors) if q.item is None else (q.item,)
-    return [sensor_item(svc.book.health(x, q.now_ms), svc.low_battery_v) for x in ids]
+    return [sensor_item(svc.book.health(x, q.now_ms), svc.settings.low_battery_v) for x in ids]
 
 
 @topic("vehicles")

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from services.parking.occupancy import OccupancyBook, SensorHealth, SpotChange
 from services.parking.panels import PanelBoard
-from services.parking.zones import ZoneCounter
+from services.parking.zones import ZoneCounter, ZoneCounts
 from shared.contracts import PanelState, SpotState, ZoneState
 from shared.replies import SensorItem, SiteSummary, SpotItem
 
@@ -25,20 +25,27 @@ def spot_state(change: SpotChange) -> SpotState:
     )
 
 
+def _counts(c: ZoneCounts) -> dict[str, object]:
+    """The counts, status and trend of a zone or of the site, as the contracts name them."""
+    return {
+        "total": c.total,
+        "free": c.free,
+        "occupied": c.occupied,
+        "unknown": c.unknown,
+        "closed": c.closed,
+        "occupancy": c.occupancy,
+        "status": str(c.status),
+        "trend": str(c.trend),
+    }
+
+
 def zone_state(zones: ZoneCounter, zone: str, now_ms: int) -> ZoneState:
     """A zone's counts, status and trend now."""
     c = zones.counts(zone, now_ms)
     return ZoneState.model_validate(
         {
             "zone": zone,
-            "total": c.total,
-            "free": c.free,
-            "occupied": c.occupied,
-            "unknown": c.unknown,
-            "closed": c.closed,
-            "occupancy": c.occupancy,
-            "status": str(c.status),
-            "trend": str(c.trend),
+            **_counts(c),
             "ts_ms": now_ms,
         }
     )
@@ -95,14 +102,7 @@ def site_item(
         {
             "site": site,
             "name": name,
-            "total": c.total,
-            "free": c.free,
-            "occupied": c.occupied,
-            "unknown": c.unknown,
-            "closed": c.closed,
-            "occupancy": c.occupancy,
-            "status": str(c.status),
-            "trend": str(c.trend),
+            **_counts(c),
             "ts_ms": now_ms,
             "vehicles": vehicles,
             "holds": holds,

@@ -22,6 +22,7 @@ from gateway.settings import GatewaySettings
 from services.parking.models import OccupancyEventRow, SpotRow
 from services.parking.occupancy import OccupancyBook
 from services.parking.service import ParkingService
+from services.parking.settings import ParkingSettings
 from services.runtime.bus import MemoryBus, MemoryNetwork
 from shared.contracts import OccupancyReport, decode
 from shared.keys import SiteKeys
@@ -141,7 +142,11 @@ def test_entries_lost_on_the_link_are_recovered_by_the_running_service(engine: E
         gw_bus.publish = lossy  # type: ignore[method-assign]
         gw_task = asyncio.create_task(gateway.run())
         parking = ParkingService(
-            SITE, park_bus, engine, clock_ms=lambda: NOW + 10**6, journal_grace_ms=100
+            SITE,
+            park_bus,
+            engine,
+            ParkingSettings(journal_grace_ms=100),
+            clock_ms=lambda: NOW + 10**6,
         )
         p_task = asyncio.create_task(parking.run())
         await asyncio.sleep(0.05)

@@ -14,6 +14,7 @@ from sqlalchemy.orm import Session
 from gateway.journal import Journal, entry_bytes
 from services.parking.models import OccupancyEventRow, SpotRow
 from services.parking.service import ParkingService
+from services.parking.settings import ParkingSettings
 from services.runtime.bus import MemoryBus, MemoryNetwork
 from shared.contracts import GuidanceAnswer, PanelState, SpotState, ZoneState, decode
 from shared.keys import SiteKeys, selector
@@ -150,7 +151,11 @@ def test_operator_actions_state_topics_and_history(engine: Engine) -> None:
         gw, svc_bus, client = MemoryBus(net), MemoryBus(net), MemoryBus(net)
         keys = SiteKeys(SITE.id)
         svc = ParkingService(
-            SITE, svc_bus, engine, clock_ms=lambda: now[0], history_interval_ms=2_000
+            SITE,
+            svc_bus,
+            engine,
+            ParkingSettings(history_interval_ms=2_000),
+            clock_ms=lambda: now[0],
         )
         spots = client.subscribe(keys.spots())
         task = asyncio.create_task(svc.run())
