@@ -48,18 +48,12 @@ from field.simulator.scenario import (
     simulate_arrays,
 )
 from field.simulator.trajectory import drive_along_road, urban_trajectory
+from services.tracking.calibration import survey_calibration
+from services.tracking.calibration.scheduler import channel_from_fit, make_calibrator
+from services.tracking.config import TrackerConfig, channel_insensitive_config
 from services.tracking.filters import IMMParams
-from services.tracking.localization import (
-    ml_fix,
-    survey_calibration,
-)
-from services.tracking.tracker import (
-    Tracker,
-    TrackerConfig,
-    channel_from_fit,
-    channel_insensitive_config,
-    make_calibrator,
-)
+from services.tracking.localization import ml_fix
+from services.tracking.tracker import Tracker
 from shared.contracts import GroundTruth, RssiReading, RssiReport
 from shared.roads import RoadNetwork
 from shared.site import Channel, Site, load_site

@@ -9,19 +9,26 @@ time. A fix whose normalised innovation squared exceeds the gate is an outlier: 
 not fed to the filter; ``reinit_after_gated`` outliers in a row mean the track is lost and
 is re-initiated on the next fix.
 
-This module is bookkeeping only; the estimation lives in the filters.
+This module is bookkeeping only; the estimation lives in the filters. ``export_state`` /
+``import_state`` carry the records and counters for a snapshot.
 """
 
 from __future__ import annotations
 
 from collections import Counter, deque
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, get_args
+
+import numpy as np
+
+from services.tracking.snapshot import PartState
 
 __all__ = ["Admission", "Lifecycle", "LifecycleParams", "TrackRecord"]
 
 Status = Literal["tentative", "confirmed", "coasting"]
 Admission = Literal["new", "continue", "out_of_order"]
+_STATUS: tuple[Status, ...] = get_args(Status)  # the codes of a snapshot's track status
+_FIELDS = 9  # integer fields of a record in a snapshot (``export_state``)
 
 
 @dataclass(frozen=True)
@@ -139,3 +146,64 @@ class Lifecycle:
                 rec.status = "coasting"
                 coasting.append(rec)
         return coasting, deleted
+
+    def export_state(self) -> PartState:
+        """Every record (its integer fields, its last outcomes) and the counters."""
+        recs = list(self.tracks.values())
+        k, n_out = len(recs), self.params.confirm_n
+        outcomes = np.full((k, n_out), -1, dtype=np.int8)
+        for i, rec in enumerate(recs):
+            outcomes[i, : len(rec.outcomes)] = list(rec.outcomes)
+        fields = np.array(
+            [
+                (
+                    r.slot,
+                    r.created_ms,
+                    r.last_ms,
+                    r.state_ms,
+                    r.offset_ms,
+                    r.updates,
+                    r.gated_in_row,
+                    r.road,
+                    _STATUS.index(r.status),
+                )
+                for r in recs
+            ],
+            dtype=np.int64,
+        ).reshape(k, _FIELDS)
+        return PartState(
+            meta={"counters": dict(self.counters)},
+            arrays={
+                "vehicle": np.array([r.vehicle for r in recs], dtype=np.str_),
+                "track": fields,
+                "outcomes": outcomes,
+            },
+        )
+
+    def import_state(self, state: PartState) -> None:
+        """Replace the records and counters by those of ``export_state``."""
+        fields = state.arrays["track"].reshape(-1, _FIELDS)
+        vehicles = [str(v) for v in state.arrays["vehicle"]]
+        if len(vehicles) != fields.shape[0]:
+            raise ValueError("track fields and vehicles differ in length")
+        tracks: dict[str, TrackRecord] = {}
+        rows = zip(vehicles, fields.tolist(), state.arrays["outcomes"], strict=True)
+        for vehicle, row, outs in rows:
+            slot, created, last, at, offset, updates, gated, road, status = row
+            tracks[vehicle] = TrackRecord(
+                vehicle=vehicle,
+                slot=slot,
+                created_ms=created,
+                last_ms=last,
+                status=_STATUS[status],
+                outcomes=deque(bool(o) for o in outs if o >= 0),
+                gated_in_row=gated,
+                updates=updates,
+                road=road,
+                state_ms=at,
+                offset_ms=offset,
+            )
+        self.tracks.clear()
+        self.tracks.update(tracks)
+        self.counters.clear()
+        self.counters.update({str(k): int(v) for k, v in state.meta["counters"].items()})

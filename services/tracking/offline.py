@@ -18,7 +18,8 @@ from typing import Any, Protocol, cast, get_args
 import numpy as np
 import orjson
 
-from services.tracking.tracker import Motion, Positioning, RoadMode, Tracker, TrackerConfig
+from services.tracking.config import Motion, Positioning, RoadMode, TrackerConfig
+from services.tracking.tracker import Tracker
 from shared.contracts import ContractError, GroundTruth, RssiReport, encode, validate
 from shared.site import Site
 

@@ -7,6 +7,12 @@ the uint8 array ``header``, and named numeric or string arrays. The header says 
 (``taken_ms``, wall clock). ``unpack`` refuses anything else with a ``SnapshotError``
 saying why: garbage, another format or version, another site, scope or configuration.
 
+A tracker's state is a tree of ``PartState``, one per part that owns state (the track
+records, the motion model's filter bank, the calibration schedule and its shadow
+pipeline), each made by its owner's ``export_state`` and read back by its
+``import_state``. ``pack_state`` stores the tree's scalars in the header under ``state``
+and its arrays as members named by their path (``calibration.shadow.motion.x``).
+
 On disk (``write_snapshot``) a snapshot is written to a temporary file in the same
 directory, flushed to the device and renamed over the old one (``os.replace``): a reader
 sees the old snapshot or the new one, never half of one, even across a crash.
@@ -19,6 +25,7 @@ import os
 import tempfile
 import zipfile
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -29,21 +36,73 @@ import orjson
 __all__ = [
     "SNAPSHOT_FORMAT",
     "SNAPSHOT_VERSION",
+    "PartState",
     "SnapshotError",
     "pack",
+    "pack_state",
     "peek",
     "read_snapshot",
     "snapshot_path",
     "unpack",
+    "unpack_state",
     "write_snapshot",
 ]
 
 SNAPSHOT_FORMAT = "parkwise-tracker-snapshot"
-SNAPSHOT_VERSION = 1
+SNAPSHOT_VERSION = 2  # 2: the state as a tree of parts (1: one flat set of arrays)
 
 
 class SnapshotError(ValueError):
     """A snapshot that cannot be used here: unreadable, or of another version, site, scope."""
+
+
+@dataclass(frozen=True)
+class PartState:
+    """One part's state: JSON scalars in ``meta``, named arrays, and the states of its parts."""
+
+    meta: Mapping[str, Any] = field(default_factory=dict)
+    arrays: Mapping[str, npt.NDArray[Any]] = field(default_factory=dict)
+    parts: Mapping[str, PartState] = field(default_factory=dict)
+
+    def part(self, name: str) -> PartState:
+        """The state of the part ``name`` (``KeyError`` when there is none)."""
+        return self.parts[name]
+
+
+def _flatten(state: PartState, prefix: str, arrays: dict[str, npt.NDArray[Any]]) -> Any:
+    """The header tree of ``state``; its arrays added to ``arrays`` under their paths."""
+    for name, a in state.arrays.items():
+        arrays[f"{prefix}{name}"] = np.asarray(a)
+    return {
+        "meta": dict(state.meta),
+        "arrays": list(state.arrays),
+        "parts": {n: _flatten(p, f"{prefix}{n}.", arrays) for n, p in state.parts.items()},
+    }
+
+
+def _rebuild(tree: Any, prefix: str, arrays: Mapping[str, npt.NDArray[Any]]) -> PartState:
+    """The ``PartState`` of a header tree; an array it names but lacks raises ``KeyError``."""
+    return PartState(
+        meta=dict(tree["meta"]),
+        arrays={name: arrays[f"{prefix}{name}"] for name in tree["arrays"]},
+        parts={n: _rebuild(t, f"{prefix}{n}.", arrays) for n, t in tree["parts"].items()},
+    )
+
+
+def pack_state(header: Mapping[str, Any], state: PartState) -> bytes:
+    """One archive of ``header`` and the state tree ``state`` (module doc)."""
+    arrays: dict[str, npt.NDArray[Any]] = {}
+    tree = _flatten(state, "", arrays)
+    return pack({**header, "state": tree}, arrays)
+
+
+def unpack_state(data: bytes, expect: Mapping[str, Any]) -> tuple[dict[str, Any], PartState]:
+    """Header and state tree of a snapshot whose header matches ``expect`` (``unpack``)."""
+    head, arrays = unpack(data, expect)
+    try:
+        return head, _rebuild(head["state"], "", arrays)
+    except (KeyError, TypeError) as exc:
+        raise SnapshotError(f"inconsistent snapshot: {exc!r}") from exc
 
 
 def pack(header: Mapping[str, Any], arrays: Mapping[str, npt.ArrayLike]) -> bytes:

@@ -10,12 +10,12 @@ from scipy import optimize, special
 from scipy.spatial import cKDTree
 
 from field.grid import generate_grid_for_spots, write_site
-from services.tracking.localization import road_ml_fix
-from services.tracking.localization.calibration import (
+from services.tracking.calibration import (
     ChannelFit,
     OnlineChannelCalibrator,
     fit_channel,
 )
+from services.tracking.localization import road_ml_fix
 from services.tracking.localization.sparse import Readings
 from shared.roads import RoadNetwork
 from shared.site import Site, load_site
@@ -291,8 +291,8 @@ def test_tracker_refits_less_often_once_converged() -> None:
         site.channel.model_copy(update={"p0_dbm": site.channel.p0_dbm + 3.0, "gamma": 2.4})
     )
     tracker = Tracker(wrong, TrackerConfig(self_calibrate=True, calibrate_every=50))
-    cal = tracker._calibrator
-    assert cal is not None
+    assert tracker.calibration is not None
+    cal = tracker.calibration.calibrator
     sizes: list[int] = []
     refit = cal.refit
 
@@ -307,6 +307,5 @@ def test_tracker_refits_less_often_once_converged() -> None:
             tracker.step(step)
     assert tracker.calibrated and abs(tracker.channel.gamma - 2.7) < 0.15
     assert sizes == [50, 100, 150, 300]  # the old schedule refitted every 50 reports
-    shadow = tracker._shadow
-    assert shadow is not None
+    shadow = tracker.calibration.shadow
     assert shadow.counters["reports"] < 0.8 * tracker.counters["reports"]

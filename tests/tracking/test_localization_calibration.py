@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.tracking.localization.calibration import (
+from services.tracking.calibration import (
     OnlineChannelCalibrator,
     fit_channel,
     survey_calibration,

@@ -12,6 +12,7 @@ import pytest
 
 from bench.accuracy import FieldData, field_data
 from services.tracking.snapshot import (
+    SNAPSHOT_VERSION,
     SnapshotError,
     pack,
     peek,
@@ -104,12 +105,12 @@ def test_restored_tracker_keeps_the_self_calibrated_channel(site: Site) -> None:
     restored = Tracker.restore(site, original.snapshot(), cfg)
     assert restored.calibrated and restored.channel == original.channel
     np.testing.assert_array_equal(restored.sensor_p0_dbm, original.sensor_p0_dbm)
-    cal, cal0 = restored._calibrator, original._calibrator
-    assert cal is not None and cal0 is not None
+    sched, sched0 = restored.calibration, original.calibration
+    assert sched is not None and sched0 is not None
+    cal, cal0 = sched.calibrator, sched0.calibrator
     assert cal.converged == cal0.converged and cal.fit.gamma == cal0.fit.gamma
     assert cal.n_reports == 0 < cal0.n_reports  # stored readings are not in a snapshot
-    assert restored._shadow is not None and original._shadow is not None
-    assert restored._shadow.lifecycle.tracks.keys() == original._shadow.lifecycle.tracks.keys()
+    assert sched.shadow.lifecycle.tracks.keys() == sched0.shadow.lifecycle.tracks.keys()
     # refits then restart from new reports: identical until the original refits
     refits = original.counters["calibration_refits"]
     compared = 0
@@ -152,12 +153,12 @@ def test_snapshot_of_another_site_scope_config_or_version_is_refused(
     with np.load(io.BytesIO(data)) as archive:
         members = {k: archive[k] for k in archive.files}
     future = pack({"site": site.id, "version": 99}, {})
-    with pytest.raises(SnapshotError, match="version 99, this tracker reads 1"):
+    with pytest.raises(SnapshotError, match=f"version 99, this tracker reads {SNAPSHOT_VERSION}"):
         Tracker.restore(site, future, cfg)
     for garbage in [b"", b"not a snapshot", data[: len(data) // 2]]:
         with pytest.raises(SnapshotError):
             Tracker.restore(site, garbage, cfg, "shard-1-of-2")
-    del members["track"]
+    del members["tracks.track"]  # the lifecycle's records
     head = peek(data)
     broken = pack(
         {k: v for k, v in head.items() if k not in ("format", "version")},

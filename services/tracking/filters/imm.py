@@ -73,6 +73,7 @@ from services.tracking.filters.models import (
     model_family,
 )
 from services.tracking.filters.slots import SlotPool, grown
+from services.tracking.snapshot import PartState
 
 __all__ = ["BatchedIMM", "IMMBank", "pack_covariance", "unpack_covariance"]
 
@@ -653,6 +654,34 @@ class BatchedIMM:
             np.ascontiguousarray(self._mu[:, sel].T),
             np.ascontiguousarray(self._cbar[:, sel].T),
         )
+
+    def export_state(self) -> PartState:
+        """The used slots and their states and mode probabilities, for a snapshot."""
+        slots = np.flatnonzero(self._slots.used)
+        return PartState(
+            meta={"capacity": self.capacity},
+            arrays={
+                "slots": slots,
+                "x": self._x[..., slots],
+                "P": self._P[..., slots],
+                "mu": self._mu[:, slots],
+                "cbar": self._cbar[:, slots],
+            },
+        )
+
+    def import_state(self, state: PartState) -> None:
+        """Replace every slot by those of ``export_state`` (the storage resized to match)."""
+        pool = SlotPool(int(state.meta["capacity"]))
+        cap, m = pool.capacity, self._m
+        slots = np.asarray(state.arrays["slots"], dtype=np.intp)
+        x, P = np.zeros((m, STATE_DIM, cap)), np.zeros((m, _NP, cap))
+        mu, cbar = np.zeros((m, cap)), np.zeros((m, cap))
+        pool.used[slots] = True
+        x[..., slots] = state.arrays["x"]
+        P[..., slots] = state.arrays["P"]
+        mu[:, slots] = state.arrays["mu"]
+        cbar[:, slots] = state.arrays["cbar"]
+        self._slots, self._x, self._P, self._mu, self._cbar = pool, x, P, mu, cbar
 
 
 def _mode_probabilities(cbar: FloatArray, logl: FloatArray) -> FloatArray:

@@ -10,6 +10,7 @@ Update with ``S = P00 + r``, ``K = [P00, P01]' / S``, ``y = z - s``: ``x += K y`
 ``P -= K S K'`` (``P00 -= P00^2/S``, ``P01 -= P00 P01/S``, ``P11 -= P01^2/S``). Storage is
 component-major, ``x (2, capacity)`` and the packed covariance ``[P00, P01, P11]``
 ``(3, capacity)``, so that every operation is a row operation over the selected slots.
+``export_state`` / ``import_state`` carry the used slots' columns for a snapshot.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 import numpy.typing as npt
 
 from services.tracking.filters.slots import SlotPool, grown
+from services.tracking.snapshot import PartState
 
 __all__ = ["BatchedKF1D"]
 
@@ -128,3 +130,22 @@ class BatchedKF1D:
         P[:, 0, 1] = P[:, 1, 0] = p01
         P[:, 1, 1] = p11
         return x, P
+
+    def export_state(self) -> PartState:
+        """The used slots and their states, for a snapshot."""
+        slots = np.flatnonzero(self._slots.used)
+        return PartState(
+            meta={"capacity": self.capacity},
+            arrays={"slots": slots, "x": self._x[:, slots], "P": self._P[:, slots]},
+        )
+
+    def import_state(self, state: PartState) -> None:
+        """Replace every slot by those of ``export_state`` (the storage resized to match)."""
+        cap = int(state.meta["capacity"])
+        slots = np.asarray(state.arrays["slots"], dtype=np.intp)
+        pool = SlotPool(cap)
+        x, P = np.zeros((2, pool.capacity)), np.zeros((3, pool.capacity))
+        pool.used[slots] = True
+        x[:, slots] = state.arrays["x"]
+        P[:, slots] = state.arrays["P"]
+        self._slots, self._x, self._P = pool, x, P

@@ -1,5 +1,5 @@
-"""Localization: RSSI ranging, position fixes, the road-constrained fix and channel calibration
-(the road network itself is ``shared.roads``).
+"""Localization: RSSI ranging, position fixes and the road-constrained fix, and the locators
+that compose them (the road network itself is ``shared.roads``).
 
 Pure numpy/scipy. A batch of N reports is ``rssi (N, n_sensors)`` in dBm with NaN where a
 sensor was not heard; anchors are ``(n_sensors, 2)`` in the site's local metric frame.
@@ -8,14 +8,19 @@ sensor was not heard; anchors are ``(n_sensors, 2)`` in the site's local metric 
 - ``wapm``: the Weighted Average Power Method and the ``Fixes`` batch type;
 - ``multilateration``: RSSI-domain maximum likelihood (batched Levenberg-Marquardt), the
   study's range-domain multilateration, and road-constrained maximum likelihood;
-- ``calibration``: fitting P0 / gamma / per-sensor offsets, survey and online.
+- ``base``: the ``Locator`` protocol, ``FixBatch`` and ``ChannelParams``;
+- ``locators``: ML, WAPM (both weightings), range multilateration, strongest-k;
+- ``road_constraint``: road projection and road-constrained ML composed with a locator.
+
+Channel calibration is ``services.tracking.calibration``.
 """
 
-from services.tracking.localization.calibration import (
-    ChannelFit,
-    OnlineChannelCalibrator,
-    fit_channel,
-    survey_calibration,
+from services.tracking.localization.base import ChannelParams, FixBatch, Locator
+from services.tracking.localization.locators import (
+    MLLocator,
+    RangeMultilaterationLocator,
+    StrongestKLocator,
+    WAPMLocator,
 )
 from services.tracking.localization.multilateration import (
     RoadFixes,
@@ -30,14 +35,21 @@ from services.tracking.localization.ranging import (
     rssi_at,
     slant_distance,
 )
+from services.tracking.localization.road_constraint import RoadMLLocator, RoadProjectionLocator
 from services.tracking.localization.wapm import Fixes, strongest_k, wapm_fix
 
 __all__ = [
-    "ChannelFit",
+    "ChannelParams",
+    "FixBatch",
     "Fixes",
-    "OnlineChannelCalibrator",
+    "Locator",
+    "MLLocator",
+    "RangeMultilaterationLocator",
     "RoadFixes",
-    "fit_channel",
+    "RoadMLLocator",
+    "RoadProjectionLocator",
+    "StrongestKLocator",
+    "WAPMLocator",
     "horizontal_range",
     "ml_cost",
     "ml_fix",
@@ -47,6 +59,5 @@ __all__ = [
     "rssi_at",
     "slant_distance",
     "strongest_k",
-    "survey_calibration",
     "wapm_fix",
 ]

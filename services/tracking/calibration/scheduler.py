@@ -1,0 +1,165 @@
+"""The calibration scheduler: when to refit the channel, and when the fit takes over.
+
+A shadow pipeline that needs no P0 or gamma (linear-power WAPM, road projection, a 1-D KF:
+it uses only the order and ratios of the readings) tracks the same reports; its positions,
+paired with the reports, feed the online calibrator. A fit takes over once two successive
+refits agree (``OnlineChannelCalibrator.converged``).
+
+Schedule, with ``n`` the reports stored at the last refit and ``b`` the backoff: until
+the fit has converged (``b = 0``) a refit runs every ``every`` shadow estimates but not
+before ``n / 2`` new ones; once converged, after ``max(every, b n)`` reports received,
+``b = 4^(r - 1)`` for ``r`` successive converged refits, at most ``backoff_max``, and the
+shadow pipeline follows only the vehicles whose ``crc32(id) / 2^32 < 1 / b``, which renews
+the stored reports about once per interval. A refit that does not converge restarts the
+schedule. Refits need at least 50 stored reports.
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.tracking.calibration.fit import ChannelFit
+from services.tracking.calibration.online import OnlineChannelCalibrator
+from services.tracking.localization.base import FloatArray
+from services.tracking.pipeline import TrackPipeline
+from services.tracking.snapshot import PartState
+from shared.contracts import RssiReport
+from shared.roads import RoadNetwork
+from shared.site import Channel, Site
+
+__all__ = ["CalibrationScheduler", "Refit", "channel_from_fit", "make_calibrator"]
+
+MIN_REPORTS = 50  # stored reports a refit needs
+
+
+def make_calibrator(
+    site: Site, network: RoadNetwork, min_readings: int = 1000
+) -> OnlineChannelCalibrator:
+    """The online fit of P0, gamma and per-sensor offsets (offsets shrunk towards 0, 2 dB)."""
+    ch = site.channel
+    return OnlineChannelCalibrator(
+        site.sensor_xy,
+        ch.antenna_height_m,
+        p0_dbm=site.sensor_p0_dbm,
+        gamma=ch.gamma,
+        sigma_db=max(ch.shadowing_db, 1.0),
+        network=network,
+        per_sensor=True,
+        offset_prior_db=2.0,
+        min_readings=min_readings,
+        # reports are stored densely (one column per sensor): bound the memory on big sites
+        capacity=max(200, min(5000, 10_000_000 // max(len(site.sensors), 1))),
+        # with per-sensor offsets the common level is uncertain to about 2 dB / sqrt(n):
+        # judge convergence on 1 dB (the per-sensor P0 are what positioning uses)
+        tol_p0_db=1.0,
+    )
+
+
+def channel_from_fit(site: Site, fit: ChannelFit) -> tuple[Channel, FloatArray]:
+    """The site's channel with a fitted P0 and gamma, and the fitted per-sensor P0."""
+    channel = site.channel.model_copy(update={"p0_dbm": fit.p0_dbm, "gamma": fit.gamma})
+    return channel, fit.sensor_p0_dbm(len(site.sensors))
+
+
+@dataclass(frozen=True)
+class Refit:
+    """A refit that ran: ``fit`` is the channel to take over, None when it did not converge."""
+
+    fit: ChannelFit | None
+
+
+class CalibrationScheduler:
+    """Feeds the calibrator from a shadow pipeline and refits on the schedule (module doc)."""
+
+    backoff_max = 16  # a converged refit waits at most 16 times the stored reports
+
+    def __init__(
+        self, shadow: TrackPipeline, calibrator: OnlineChannelCalibrator, every: int
+    ) -> None:
+        self.shadow = shadow
+        self.calibrator = calibrator
+        self.every = every
+        self.settled_refits = 0  # successive refits that converged
+        self.refit_reports = 0  # reports stored at the last refit
+        self.seen_since_refit = 0  # reports received since the last refit
+        self.since_refit = 0  # shadow estimates stored since the last refit
+        self._rank: dict[str, float] = {}
+
+    @property
+    def backoff(self) -> int:
+        """``b`` of the module doc: 0 until the fit has converged."""
+        if self.settled_refits == 0:
+            return 0
+        return int(min(4 ** (self.settled_refits - 1), self.backoff_max))
+
+    def _followed(self, reports: Sequence[RssiReport]) -> Sequence[RssiReport]:
+        """The reports of the vehicles the shadow pipeline follows."""
+        b = self.backoff
+        if b <= 1:
+            return reports
+        rank = self._rank
+        for r in reports:
+            if r.vehicle not in rank:
+                rank[r.vehicle] = zlib.crc32(r.vehicle.encode()) / 2.0**32
+        return [r for r in reports if rank[r.vehicle] < 1.0 / b]
+
+    def _due(self) -> bool:
+        """Whether enough reports came in since the last refit."""
+        every, base, b = self.every, self.refit_reports, self.backoff
+        if b == 0:
+            return self.since_refit >= max(every, base // 2)
+        return self.seen_since_refit >= max(every, b * base)
+
+    def observe(self, reports: Sequence[RssiReport]) -> Refit | None:
+        """Track ``reports`` in the shadow pipeline, store them, and refit when due."""
+        shadow, cal = self.shadow, self.calibrator
+        if not reports:
+            return None
+        self.seen_since_refit += len(reports)
+        followed = self._followed(reports)
+        estimates = shadow.step(followed) if followed else []
+        if estimates:
+            row_of = {(r.vehicle, r.ts_ms): i for i, r in enumerate(followed)}
+            rows = [row_of[(e.vehicle, e.ts_ms)] for e in estimates]
+            readings = shadow.readings([followed[i] for i in rows])  # sparse: O(readings)
+            cal.add(np.array([[e.x_m, e.y_m] for e in estimates]), readings)
+            self.since_refit += len(estimates)
+        if not estimates or not self._due() or cal.n_reports < MIN_REPORTS:
+            return None
+        self.since_refit = self.seen_since_refit = 0
+        self.refit_reports = cal.n_reports
+        fit = cal.refit()
+        if fit is not None and cal.converged:
+            self.settled_refits += 1
+            return Refit(fit)
+        self.settled_refits = 0
+        return Refit(None)
+
+    def export_state(self) -> PartState:
+        """The schedule, the calibrator's fit and the shadow pipeline (not stored readings)."""
+        return PartState(
+            meta={
+                "settled_refits": self.settled_refits,
+                "refit_reports": self.refit_reports,
+                "seen_since_refit": self.seen_since_refit,
+                "since_refit": self.since_refit,
+            },
+            parts={
+                "calibrator": self.calibrator.export_state(),
+                "shadow": self.shadow.export_state(),
+            },
+        )
+
+    def import_state(self, state: PartState) -> None:
+        """Go on from a state of ``export_state``."""
+        meta = state.meta
+        self.settled_refits = int(meta["settled_refits"])
+        self.refit_reports = int(meta["refit_reports"])
+        self.seen_since_refit = int(meta["seen_since_refit"])
+        self.since_refit = int(meta["since_refit"])
+        self.calibrator.import_state(state.part("calibrator"))
+        self.shadow.import_state(state.part("shadow"))

@@ -1,0 +1,108 @@
+"""The road constraint composed with a locator: projection, or maximum likelihood on the road.
+
+``RoadProjectionLocator``: a fix within ``snap_m`` of a road is replaced by its orthogonal
+projection ``p`` onto the nearest road, with along-road coordinate ``s`` and variance
+``t' C t``. ``RoadMLLocator``: after the same projection, the position on the nearest
+roads (within ``candidate_m``) that maximises the RSSI likelihood
+(``multilateration.road_ml_fix``), its along-road variance scaled by ``var_scale``; a
+report it cannot fix keeps the unconstrained fix and no road.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import numpy.typing as npt
+
+from services.tracking.localization.base import (
+    ChannelParams,
+    FixBatch,
+    FloatArray,
+    Locator,
+    Rssi,
+)
+from services.tracking.localization.multilateration import road_ml_fix
+from services.tracking.localization.sparse import Readings
+from shared.roads import RoadNetwork
+
+__all__ = ["RoadMLLocator", "RoadProjectionLocator"]
+
+
+def _projected(
+    fx: FixBatch, network: RoadNetwork, snap_m: float
+) -> tuple[FixBatch, npt.NDArray[np.bool_], FloatArray]:
+    """``fx`` with the road, tangent, along and its variance of the projection, which fixes
+    are near a road, and their projections."""
+    proj = network.project(fx.xy)
+    near = fx.ok & (proj.distance_m <= snap_m)
+    road = fx.road.copy()
+    road[near] = proj.road_idx[near]
+    tangent = np.array(proj.tangent, dtype=float)
+    along = np.array(proj.along_m, dtype=float)
+    var_along = np.einsum("ki,kij,kj->k", proj.tangent, fx.cov, proj.tangent)
+    out = replace(fx, road=road, tangent=tangent, along=along, var_along=var_along)
+    return out, near, np.asarray(proj.xy, dtype=float)
+
+
+@dataclass(frozen=True)
+class RoadProjectionLocator:
+    """Fixes of ``inner`` projected onto the nearest road within ``snap_m``."""
+
+    inner: Locator
+    network: RoadNetwork
+    snap_m: float
+
+    def locate(self, rssi: Rssi, channel: ChannelParams) -> FixBatch:
+        fx = self.inner.locate(rssi, channel)
+        if len(fx) == 0:
+            return fx
+        out, near, on_road = _projected(fx, self.network, self.snap_m)
+        if np.any(near):
+            xy = out.xy.copy()
+            xy[near] = on_road[near]
+            out = replace(out, xy=xy)
+        return out
+
+
+@dataclass(frozen=True)
+class RoadMLLocator:
+    """Maximum likelihood along the roads near each fix of ``inner`` (within ``snap_m``)."""
+
+    inner: Locator
+    network: RoadNetwork
+    anchors: FloatArray
+    snap_m: float
+    candidate_m: float
+    var_scale: float
+
+    def locate(self, rssi: Rssi, channel: ChannelParams) -> FixBatch:
+        fx = self.inner.locate(rssi, channel)
+        if len(fx) == 0:
+            return fx
+        out, near, _ = _projected(fx, self.network, self.snap_m)
+        if not np.any(near):
+            return out
+        ch = channel
+        sel = np.flatnonzero(near)
+        r = road_ml_fix(
+            rssi.take(sel) if isinstance(rssi, Readings) else rssi[sel],
+            self.anchors,
+            ch.p0_dbm,
+            ch.gamma,
+            ch.sigma_db,
+            ch.h_m,
+            self.network,
+            candidate_m=self.candidate_m,
+        )
+        good = r.ok
+        sel_ok = sel[good]
+        xy, road, along = out.xy.copy(), out.road.copy(), out.along.copy()
+        var_along, tangent = out.var_along.copy(), out.tangent.copy()
+        road[sel_ok] = r.road_idx[good]
+        along[sel_ok] = r.along_m[good]
+        var_along[sel_ok] = r.var_along[good] * self.var_scale
+        xy[sel_ok] = r.xy[good]
+        tangent[sel_ok] = r.tangent[good]
+        road[sel[~good]] = -1
+        return replace(out, xy=xy, road=road, along=along, var_along=var_along, tangent=tangent)

@@ -1,0 +1,130 @@
+"""The along-road motion model: a 1-D nearly-constant-velocity KF on the road under the track.
+
+State ``[s, v]`` along the track's road (``services.tracking.filters.kalman1d``); the fix's
+along-road coordinate ``s`` is measured with variance ``max(var_along, 0.05)``, and only a
+fix on the track's road is usable. A track starts at ``[s, 0]`` with ``P = diag(var_along,
+sigma_v^2)``. At a junction (the fix on another road) the state is carried over: the
+position ``p(s)`` and velocity ``v t`` are projected onto the new road (``s'`` its
+coordinate there, ``v' = v t . t'``), keeping ``P``. The 2-D estimate is the road point with
+``C = P_ss t t' + c^2 n n'`` (``c`` the across-road standard deviation).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from services.tracking.filters import BatchedKF1D
+from services.tracking.lifecycle import TrackRecord
+from services.tracking.localization.base import FixBatch
+from services.tracking.motion.base import Correction, FloatArray, Gate, IntArray, Kinematics
+from services.tracking.snapshot import PartState
+from shared.roads import RoadNetwork
+
+__all__ = ["AlongRoadMotion"]
+
+
+class AlongRoadMotion:
+    """Tracks along the roads in a ``BatchedKF1D``."""
+
+    needs_road = True
+
+    def __init__(
+        self,
+        sigma_mps2: float,
+        network: RoadNetwork,
+        *,
+        across_road_m: float,
+        init_speed_sigma_mps: float,
+        capacity: int = 256,
+    ) -> None:
+        self.network = network
+        self.across_road_m = across_road_m
+        self.init_speed_sigma_mps = init_speed_sigma_mps
+        self.bank = BatchedKF1D(sigma_mps2, capacity=capacity)
+
+    def start(self, fx: FixBatch, rows: IntArray) -> tuple[IntArray, IntArray]:
+        k = len(rows)
+        slots = self.bank.allocate(k)
+        x0 = np.column_stack([fx.along[rows], np.zeros(k)])
+        P0 = np.zeros((k, 2, 2))
+        P0[:, 0, 0] = np.maximum(fx.var_along[rows], 0.05)
+        P0[:, 1, 1] = self.init_speed_sigma_mps**2
+        self.bank.initiate(slots, x0, P0)
+        return slots.astype(np.int64), fx.road[rows].copy()
+
+    def release(self, slot: int) -> None:
+        self.bank.release(np.array([slot]))
+
+    def _switch_roads(self, tracks: Sequence[TrackRecord], fx: FixBatch, rows: IntArray) -> int:
+        """Carry each track whose fix is on another road onto it; how many were."""
+        changes = 0
+        for r, rec in zip(rows, tracks, strict=True):
+            new_road = int(fx.road[r])
+            if new_road < 0 or new_road == rec.road or not fx.ok[r]:
+                continue
+            slot = np.array([rec.slot])
+            x, P = self.bank.estimate(slot)
+            pos, tan = self.network.point_at(np.array([rec.road]), x[:, 0])
+            vel = tan[0] * x[0, 1]
+            proj = self.network.project_onto(np.array([new_road]), pos)
+            s_new = float(proj.along_m[0])
+            v_new = float(vel @ proj.tangent[0])
+            self.bank.initiate(slot, np.array([[s_new, v_new]]), P.copy())
+            rec.road = new_road
+            changes += 1
+        return changes
+
+    def correct(
+        self,
+        tracks: Sequence[TrackRecord],
+        fx: FixBatch,
+        rows: IntArray,
+        dt: FloatArray,
+        gate: Gate,
+    ) -> Correction:
+        bank = self.bank
+        slots = np.array([t.slot for t in tracks], dtype=np.int64)
+        ok = fx.ok[rows].copy()
+        changes = self._switch_roads(tracks, fx, rows)
+        bank.predict(slots, dt)
+        zhat, hph = bank.predicted_measurement(slots)
+        z = fx.along[rows]
+        rvar = np.maximum(fx.var_along[rows], 0.05)
+        nis = (z - zhat) ** 2 / (hph + rvar)
+        ok &= fx.road[rows] == np.array([t.road for t in tracks])
+        accepted = ok & ~gate(tracks, nis)
+        if np.any(accepted):
+            bank.update(slots[accepted], z[accepted], rvar[accepted])
+        return Correction(ok=ok, accepted=accepted, road_changes=changes)
+
+    def coast(self, slots: IntArray, dt: FloatArray) -> None:
+        self.bank.predict(slots, dt)
+
+    def kinematics(
+        self, tracks: Sequence[TrackRecord], fx: FixBatch | None, rows: IntArray | None
+    ) -> Kinematics:
+        road = np.array([t.road for t in tracks], dtype=np.int64)
+        slots = np.array([t.slot for t in tracks])
+        x, P = self.bank.estimate(slots)
+        pos, tan = self.network.point_at(road, x[:, 0])
+        nrm = np.column_stack([-tan[:, 1], tan[:, 0]])
+        cov = (
+            P[:, 0, 0, None, None] * tan[:, :, None] * tan[:, None, :]
+            + (self.across_road_m**2) * nrm[:, :, None] * nrm[:, None, :]
+        )
+        return Kinematics(
+            pos=pos,
+            vel=tan * x[:, 1:2],
+            cov=cov,
+            probs=[{"cv": 1.0, "ct": 0.0} for _ in range(len(tracks))],
+            road=road,
+            along=x[:, 0],
+        )
+
+    def export_state(self) -> PartState:
+        return self.bank.export_state()
+
+    def import_state(self, state: PartState) -> None:
+        self.bank.import_state(state)

@@ -1,0 +1,98 @@
+"""The MotionModel role: a track's state between fixes, kept in slots of a filter bank.
+
+The pipeline (``services.tracking.pipeline``) owns the lifecycle and asks the motion model
+to ``start`` tracks on fixes, ``correct`` them with the next fixes (predict over each
+track's own ``dt``, then update where the ``Gate`` lets the fix through), ``coast`` them
+forward and report their ``kinematics``: position, velocity and their 2-D covariance in
+the local frame, mode probabilities, and the road under the estimate. Each model exports
+and imports its own state for a snapshot.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from services.tracking.lifecycle import TrackRecord
+from services.tracking.localization.base import FixBatch
+from services.tracking.snapshot import PartState
+
+__all__ = ["Correction", "Gate", "Kinematics", "MotionModel"]
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
+
+# which fixes are outliers, given the tracks and the fixes' normalised innovations squared
+Gate = Callable[[Sequence[TrackRecord], FloatArray], BoolArray]
+
+
+@dataclass(frozen=True)
+class Correction:
+    """Of each fix offered: whether it was usable (``ok``) and whether it was applied."""
+
+    ok: BoolArray
+    accepted: BoolArray
+    road_changes: int = 0  # tracks carried onto another road (at a junction)
+
+
+@dataclass(frozen=True)
+class Kinematics:
+    """Estimates of ``k`` tracks in the local frame."""
+
+    pos: FloatArray  # (k, 2)
+    vel: FloatArray  # (k, 2)
+    cov: FloatArray  # (k, 2, 2) of the position
+    probs: list[dict[str, float]]  # mode probabilities by model family
+    road: IntArray  # (k,) road index, -1 off the roads
+    along: FloatArray  # (k,) along-road coordinate, NaN off the roads
+
+
+class MotionModel(Protocol):
+    """A motion model over the tracks of one pipeline."""
+
+    @property
+    def needs_road(self) -> bool:
+        """Whether a track can only start on a fix with a road under it."""
+        ...
+
+    def start(self, fx: FixBatch, rows: IntArray) -> tuple[IntArray, IntArray]:
+        """Start tracks on the fixes ``rows``: their slots (-1: no state) and roads."""
+        ...
+
+    def release(self, slot: int) -> None:
+        """Free a track's slot."""
+        ...
+
+    def correct(
+        self,
+        tracks: Sequence[TrackRecord],
+        fx: FixBatch,
+        rows: IntArray,
+        dt: FloatArray,
+        gate: Gate,
+    ) -> Correction:
+        """Predict each track over ``dt`` and update it with its fix where ``gate`` allows."""
+        ...
+
+    def coast(self, slots: IntArray, dt: FloatArray) -> None:
+        """Predict tracks over ``dt`` with no measurement."""
+        ...
+
+    def kinematics(
+        self, tracks: Sequence[TrackRecord], fx: FixBatch | None, rows: IntArray | None
+    ) -> Kinematics:
+        """The estimates of ``tracks``; a model with no state reads them off ``fx[rows]``."""
+        ...
+
+    def export_state(self) -> PartState:
+        """Everything needed to go on exactly from here."""
+        ...
+
+    def import_state(self, state: PartState) -> None:
+        """Go on from a state of ``export_state``."""
+        ...
