@@ -10,7 +10,7 @@ its variance ``t' C t`` (``t`` the road's unit tangent, ``C`` the fix covariance
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
@@ -70,6 +70,7 @@ class FixBatch:
         return int(self.xy.shape[0])
 
 
+@runtime_checkable
 class Locator(Protocol):
     """Positions every report of a batch."""
 

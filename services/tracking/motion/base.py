@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
@@ -52,6 +52,7 @@ class Kinematics:
     along: FloatArray  # (k,) along-road coordinate, NaN off the roads
 
 
+@runtime_checkable
 class MotionModel(Protocol):
     """A motion model over the tracks of one pipeline."""
 
