@@ -94,9 +94,9 @@ def track(
     ] = None,
 ) -> None:
     """Track vehicles offline: the same code the tracking service runs."""
+    from services.tracking.config import TrackerConfig
     from services.tracking.filters import IMMParams
     from services.tracking.offline import OfflineError, track_file
-    from services.tracking.tracker import TrackerConfig
 
     s = open_site(site)
     if turn_rate and motion != "imm":
@@ -107,20 +107,33 @@ def track(
     except ValueError as exc:
         err.print(f"[red]error:[/] {exc}")
         raise typer.Exit(2) from exc
+    from rich.progress import Progress
+
     try:
-        summary = track_file(
-            s,
-            reports,
-            out,
-            positioning=positioning,
-            road=road,
-            motion=motion,
-            strongest_k=strongest,
-            batch_ms=batch_ms,
-            self_calibrate=self_calibrate,
-            errors=err,
-            config=config,
-        )
+        size = reports.stat().st_size
+    except OSError:
+        size = None  # track_file says why it cannot read it
+    try:
+        with Progress(console=err, transient=True) as progress:
+            task = progress.add_task("tracking", total=size)
+
+            def advance(done: int) -> None:
+                progress.update(task, completed=done)
+
+            summary = track_file(
+                s,
+                reports,
+                out,
+                positioning=positioning,
+                road=road,
+                motion=motion,
+                strongest_k=strongest,
+                batch_ms=batch_ms,
+                self_calibrate=self_calibrate,
+                errors=err,
+                config=config,
+                progress=advance,
+            )
     except OfflineError as exc:
         err.print(f"[red]error:[/] {exc}")
         raise typer.Exit(2) from exc

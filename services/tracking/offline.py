@@ -10,7 +10,7 @@ and reason and skipped; the lines around it are unaffected. Consecutive reports 
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, Protocol, cast, get_args
@@ -37,15 +37,23 @@ class ErrorSink(Protocol):
 
 
 def iter_reports(
-    path: Path, refused: Counter[str], errors: ErrorSink | None
+    path: Path,
+    refused: Counter[str],
+    errors: ErrorSink | None,
+    read_bytes: Callable[[int], None] | None = None,
 ) -> Iterator[RssiReport]:
-    """Yield the valid RSSI reports of a file, reporting each bad line once."""
+    """Yield the valid RSSI reports of a file, reporting each bad line once.
+
+    ``read_bytes`` is told the size of every line read (for a progress display).
+    """
     try:
         fh = path.open("rb")
     except OSError as exc:
         raise OfflineError(f"cannot read {path}: {exc}") from exc
     with fh:
         for lineno, line in enumerate(fh, start=1):
+            if read_bytes is not None:
+                read_bytes(len(line))
             if not line.strip():
                 continue
             try:
@@ -86,8 +94,12 @@ def track_file(
     self_calibrate: bool = True,
     errors: ErrorSink | None = None,
     config: TrackerConfig | None = None,
+    progress: Callable[[int], None] | None = None,
 ) -> dict[str, int]:
-    """Track every report of ``reports`` and write one estimate per processed report."""
+    """Track every report of ``reports`` and write one estimate per processed report.
+
+    ``progress`` is told, after each batch, how many bytes of ``reports`` were read.
+    """
     base = config or TrackerConfig()
     for value, allowed, what in (
         (positioning, get_args(Positioning), "positioning"),
@@ -115,6 +127,12 @@ def track_file(
         fh = out.open("wb")
     except OSError as exc:
         raise OfflineError(f"cannot write {out}: {exc}") from exc
+    done = 0
+
+    def count(n: int) -> None:
+        nonlocal done
+        done += n
+
     with fh:
         batch: list[RssiReport] = []
 
@@ -124,9 +142,11 @@ def track_file(
                 fh.write(encode(est) + b"\n")
                 n += 1
             batch.clear()
+            if progress is not None:
+                progress(done)
             return n
 
-        for rep in iter_reports(reports, refused, errors):
+        for rep in iter_reports(reports, refused, errors, count):
             read += 1
             if batch and (abs(rep.ts_ms - batch[0].ts_ms) >= batch_ms or len(batch) >= 4096):
                 written += flush()
