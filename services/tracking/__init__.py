@@ -1,1 +1,3 @@
-"""Tracking: localization, filters, track lifecycle and the tracking pipeline."""
+"""Tracking: reports located (``localization``), followed by a motion model (``motion``) over
+the track lifecycle (``pipeline``), the channel self-calibrated (``calibration``); the
+``tracker`` composes them and the ``service`` runs it per shard."""
