@@ -331,7 +331,7 @@ def tracking(
         snapshot_ms=snapshot_ms,
         settle_ms=settle_ms,
     )
-    _run_service("tracking", settings, TrackingService.from_settings, connect)
+    _run_service("tracking", settings, TrackingService, connect)
 
 
 def _engine(database_url: str) -> Any:

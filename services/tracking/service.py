@@ -88,40 +88,27 @@ class TrackingService:
         self,
         site: Site,
         bus: Bus,
+        settings: TrackingSettings | None = None,
         *,
-        shards: Sequence[int] = (0,),
-        n_shards: int = 1,
         config: TrackerConfig | None = None,
-        tick_ms: int = 20,
-        instance: str = "tracking",
-        queue_size: int = 200_000,
         clock_ms: Callable[[], int] = wall_ms,
-        standby: bool = True,
-        state_dir: Path | None = None,
-        snapshot_ms: int = 500,
-        settle_ms: int = 500,
         buffer_ms: int | None = None,
     ) -> None:
-        if n_shards < 1 or not shards or any(not 0 <= s < n_shards for s in shards):
-            raise ValueError(f"shards {list(shards)} must be in [0, {n_shards})")
-        if not 1 <= tick_ms <= 1000:
-            raise ValueError("tick_ms must be in [1, 1000]")
-        if snapshot_ms < 1 or settle_ms < 0:
-            raise ValueError("snapshot_ms must be >= 1 and settle_ms >= 0")
+        self.settings = settings = settings or TrackingSettings()
         self.site = site
         self.bus = bus
         self.keys = SiteKeys(site.id)
-        self.shards = tuple(sorted(set(shards)))
-        self.n_shards = n_shards
-        self.config = config or TrackerConfig()
-        self.tick_ms = tick_ms
-        self.instance = instance
-        self.queue_size = queue_size
+        self.shards = tuple(sorted(set(settings.shard)))
+        self.n_shards = settings.shards
+        self.config = config or TrackerConfig(self_calibrate=settings.self_calibrate)
+        self.tick_ms = settings.tick_ms
+        self.instance = instance = settings.instance
+        self.queue_size = settings.queue_size
         self.clock_ms = clock_ms
-        self.standby = standby
-        self.state_dir = state_dir
-        self.snapshot_ms = snapshot_ms
-        self.settle_ms = settle_ms
+        self.standby = settings.standby
+        self.state_dir = settings.state_dir
+        self.snapshot_ms = snapshot_ms = settings.snapshot_ms
+        self.settle_ms = settings.settle_ms
         # a standby's buffer must reach back past the last snapshot it may resume from
         self.buffer_ms = max(3000, 4 * snapshot_ms) if buffer_ms is None else buffer_ms
         self.candidate = Candidate(clock_ms(), instance)
@@ -130,24 +117,6 @@ class TrackingService:
         self._events: asyncio.Queue[tuple[EventKind, int, Any]] = asyncio.Queue()
         self._tasks: list[asyncio.Task[None]] = []
         self._closing: list[Subscription[Any] | Token] = []
-
-    @classmethod
-    def from_settings(cls, site: Site, bus: Bus, settings: TrackingSettings) -> TrackingService:
-        """The instance ``settings`` describe (``services.tracking.settings``)."""
-        return cls(
-            site,
-            bus,
-            shards=settings.shard,
-            n_shards=settings.shards,
-            config=TrackerConfig(self_calibrate=settings.self_calibrate),
-            tick_ms=settings.tick_ms,
-            instance=settings.instance,
-            queue_size=settings.queue_size,
-            standby=settings.standby,
-            state_dir=settings.state_dir,
-            snapshot_ms=settings.snapshot_ms,
-            settle_ms=settings.settle_ms,
-        )
 
     # -- tracking ------------------------------------------------------------------------
 

@@ -16,6 +16,7 @@ from bench.accuracy import FieldData, field_data
 from services.runtime.bus import MemoryBus, MemoryNetwork
 from services.tracking.ownership import Candidate, Claim
 from services.tracking.service import TrackingService
+from services.tracking.settings import TrackingSettings
 from services.tracking.snapshot import snapshot_path
 from services.tracking.tracker import TrackerConfig
 from shared.contracts import TrackEstimate, decode, encode
@@ -68,10 +69,19 @@ def test_claim_waits_to_settle_ranks_first_and_for_the_owner_to_go() -> None:
 # -- the service ----------------------------------------------------------------------------
 
 
-def _service(site: Site, bus: MemoryBus, name: str, **kw: Any) -> TrackingService:
-    kw.setdefault("settle_ms", 100)
-    kw.setdefault("snapshot_ms", 100)
-    return TrackingService(site, bus, config=CFG, instance=name, **kw)
+def _service(
+    site: Site,
+    bus: MemoryBus,
+    name: str,
+    clock_ms: Callable[[], int] | None = None,
+    **settings: Any,
+) -> TrackingService:
+    settings.setdefault("settle_ms", 100)
+    settings.setdefault("snapshot_ms", 100)
+    given = TrackingSettings(instance=name, **settings)
+    if clock_ms is None:
+        return TrackingService(site, bus, given, config=CFG)
+    return TrackingService(site, bus, given, config=CFG, clock_ms=clock_ms)
 
 
 async def _stats(bus: MemoryBus, name: str) -> dict[str, Any]:

@@ -10,6 +10,7 @@ import orjson
 from bench.accuracy import field_data
 from services.runtime.bus import MemoryBus, MemoryNetwork
 from services.tracking.service import TrackingService
+from services.tracking.settings import TrackingSettings
 from services.tracking.tracker import TrackerConfig
 from shared.contracts import TrackEstimate, decode, encode
 from shared.keys import SiteKeys, shard_of
@@ -26,10 +27,8 @@ def test_tracks_its_shard_only_and_publishes_estimates(site: Site) -> None:
         svc = TrackingService(
             site,
             svc_bus,
-            shards=[1],
-            n_shards=2,
+            TrackingSettings(shard=[1], shards=2, tick_ms=20),
             config=TrackerConfig(self_calibrate=False),
-            tick_ms=20,
         )
         tracks = watcher.subscribe(keys.tracks())
         alive = watcher.watch_liveliness(keys.alive_watch("tracking"))
@@ -50,7 +49,7 @@ def test_tracks_its_shard_only_and_publishes_estimates(site: Site) -> None:
             for _ in range(sent)
         ]
         (stats,) = orjson.loads(
-            (await watcher.query(keys.state("tracking", "tracking")))[0].unwrap()
+            (await watcher.query(keys.state("tracking", svc.instance)))[0].unwrap()
         )
         task.cancel()
         assert (
