@@ -54,13 +54,13 @@ from services.tracking.config import TrackerConfig, channel_insensitive_config
 from services.tracking.filters import IMMParams
 from services.tracking.localization import ml_fix
 from services.tracking.tracker import Tracker
+from shared.arrays import FloatArray
 from shared.contracts import GroundTruth, RssiReading, RssiReport
 from shared.roads import RoadNetwork
 from shared.site import Channel, Site, load_site
 
 __all__ = ["run"]
 
-FloatArray = npt.NDArray[np.float64]
 SITES = Path(__file__).resolve().parents[1] / "deploy" / "sites"
 START_MS = 1_765_533_600_000
 

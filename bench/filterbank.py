@@ -14,9 +14,9 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import numpy.typing as npt
 
 from services.tracking.filters import BatchedIMM, BatchedKF1D, IMMParams, initial_state
+from shared.arrays import FloatArray
 
 __all__ = [
     "BankRun",
@@ -30,8 +30,6 @@ __all__ = [
     "tune",
     "tune_kf1d",
 ]
-
-FloatArray = npt.NDArray[np.float64]
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ from typing import Literal
 
 from services.tracking.filters import IMMParams
 from services.tracking.lifecycle import LifecycleParams
-from services.tracking.localization.base import FloatArray, Locator
+from services.tracking.localization.base import Locator
 from services.tracking.localization.locators import (
     MLLocator,
     RangeMultilaterationLocator,
@@ -23,6 +23,7 @@ from services.tracking.localization.locators import (
 )
 from services.tracking.localization.road_constraint import RoadMLLocator, RoadProjectionLocator
 from services.tracking.motion import AlongRoadMotion, MotionModel, PlanarMotion, RawMotion
+from shared.arrays import FloatArray
 from shared.roads import RoadNetwork
 
 __all__ = [

@@ -20,15 +20,14 @@ import numpy.typing as npt
 from services.tracking.lifecycle import Lifecycle, LifecycleParams, TrackRecord
 from services.tracking.localization.base import ChannelParams, FixBatch, Locator, Rssi
 from services.tracking.localization.sparse import Readings
-from services.tracking.motion.base import FloatArray, MotionModel
+from services.tracking.motion.base import MotionModel, Round
 from services.tracking.snapshot import PartState
+from shared.arrays import FloatArray, IntArray
 from shared.contracts import RssiReport, TrackEstimate
 from shared.roads import RoadNetwork
 from shared.site import Site
 
 __all__ = ["TrackPipeline"]
-
-IntArray = npt.NDArray[np.int64]
 
 
 class TrackPipeline:
@@ -188,7 +187,7 @@ class TrackPipeline:
         if np.any(late):
             self.counters["late_after_coast"] += int(late.sum())
             dt = np.maximum(dt, 0.0)
-        c = self.motion.correct(tracks, fx, rows, dt, self._gated)
+        c = self.motion.correct(Round(tracks, fx, rows, dt, self._gated))
         if c.road_changes:
             self.counters["road_changes"] += c.road_changes
         for r, rep, rec, accepted, fix_ok in zip(

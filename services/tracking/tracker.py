@@ -20,7 +20,6 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 
 from services.tracking.calibration.scheduler import (
     CalibrationScheduler,
@@ -38,13 +37,12 @@ from services.tracking.localization.base import ChannelParams, FixBatch, Rssi
 from services.tracking.localization.sparse import Readings
 from services.tracking.pipeline import TrackPipeline
 from services.tracking.snapshot import PartState, SnapshotError, pack_state, unpack_state
+from shared.arrays import FloatArray
 from shared.contracts import RssiReport, TrackEstimate
 from shared.roads import RoadNetwork
 from shared.site import Channel, Site
 
 __all__ = ["Tracker", "TrackerConfig", "build_pipeline"]
-
-FloatArray = npt.NDArray[np.float64]
 
 
 def build_pipeline(

@@ -12,10 +12,9 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from shared.arrays import FloatArray
 from shared.roads import RoadNetwork
 from shared.site import Site, load_site
-
-FloatArray = npt.NDArray[np.float64]
 
 SITE_PATH = Path(__file__).resolve().parents[2] / "deploy" / "sites" / "uab-campus.geojson"
 P0_DBM = -40.0

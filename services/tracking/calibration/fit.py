@@ -54,8 +54,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy import special
 
-from services.tracking.localization.ranging import FloatArray
-from services.tracking.localization.wapm import IntArray
+from shared.arrays import FloatArray, IntArray
 
 __all__ = ["RELOCALIZE_TOL_DB", "TOBIT_TOL_DB", "ChannelFit", "fit_channel"]
 

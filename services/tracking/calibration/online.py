@@ -38,10 +38,9 @@ from services.tracking.calibration.fit import (
     fit_channel,
 )
 from services.tracking.localization.multilateration import ml_fix, road_ml_fix
-from services.tracking.localization.ranging import FloatArray
 from services.tracking.localization.sparse import Readings
-from services.tracking.localization.wapm import IntArray
 from services.tracking.snapshot import PartState
+from shared.arrays import FloatArray, IntArray
 from shared.roads import RoadNetwork
 
 __all__ = ["OnlineChannelCalibrator"]

@@ -24,9 +24,9 @@ import numpy as np
 
 from services.tracking.calibration.fit import ChannelFit
 from services.tracking.calibration.online import OnlineChannelCalibrator
-from services.tracking.localization.base import FloatArray
 from services.tracking.pipeline import TrackPipeline
 from services.tracking.snapshot import PartState
+from shared.arrays import FloatArray
 from shared.contracts import RssiReport
 from shared.roads import RoadNetwork
 from shared.site import Channel, Site

@@ -74,11 +74,10 @@ from services.tracking.filters.models import (
 )
 from services.tracking.filters.slots import SlotPool, grown
 from services.tracking.snapshot import PartState
+from shared.arrays import FloatArray, IntArray
 
 __all__ = ["BatchedIMM", "IMMBank", "pack_covariance", "unpack_covariance"]
 
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.intp]
 Selector = slice | IntArray
 
 _LOG_2PI = math.log(2.0 * math.pi)

@@ -20,11 +20,9 @@ import numpy.typing as npt
 
 from services.tracking.filters.slots import SlotPool, grown
 from services.tracking.snapshot import PartState
+from shared.arrays import FloatArray, IntArray
 
 __all__ = ["BatchedKF1D"]
-
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.intp]
 
 
 class BatchedKF1D:

@@ -87,7 +87,8 @@ from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import numpy as np
-import numpy.typing as npt
+
+from shared.arrays import FloatArray
 
 __all__ = [
     "MEASUREMENT_MATRIX",
@@ -113,7 +114,6 @@ __all__ = [
     "model_family",
 ]
 
-FloatArray = npt.NDArray[np.float64]
 
 STATE_DIM = 5
 MEASUREMENT_MATRIX: FloatArray = np.array([[1.0, 0, 0, 0, 0], [0, 0, 1.0, 0, 0]])

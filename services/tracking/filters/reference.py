@@ -45,11 +45,9 @@ from services.tracking.filters.models import (
     fixed_turn_rate,
 )
 from services.tracking.filters.slots import SlotPool
+from shared.arrays import FloatArray, IntArray
 
 __all__ = ["CoordinatedTurnEKF", "FixedTurnEKF", "ReferenceBank", "ReferenceIMM"]
-
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.intp]
 
 
 class CoordinatedTurnEKF(ExtendedKalmanFilter):  # type: ignore[misc]

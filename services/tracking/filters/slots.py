@@ -5,10 +5,9 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["SlotPool", "grown"]
+from shared.arrays import FloatArray, IntArray
 
-IntArray = npt.NDArray[np.intp]
-FloatArray = npt.NDArray[np.float64]
+__all__ = ["SlotPool", "grown"]
 
 
 class SlotPool:

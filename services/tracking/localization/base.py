@@ -17,11 +17,11 @@ import numpy.typing as npt
 
 from services.tracking.localization.sparse import Readings
 from services.tracking.localization.wapm import Fixes
+from shared.arrays import FloatArray
 from shared.site import Channel
 
 __all__ = ["ChannelParams", "FixBatch", "Locator", "Rssi"]
 
-FloatArray = npt.NDArray[np.float64]
 Rssi = FloatArray | Readings  # dense (k, n_sensors) with NaN unheard, or sparse
 
 

@@ -12,10 +12,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.tracking.localization.base import ChannelParams, FixBatch, FloatArray, Locator, Rssi
+from services.tracking.localization.base import ChannelParams, FixBatch, Locator, Rssi
 from services.tracking.localization.multilateration import ml_fix, range_multilateration
 from services.tracking.localization.sparse import Readings
 from services.tracking.localization.wapm import WapmWeights, strongest_k, wapm_fix
+from shared.arrays import FloatArray
 
 __all__ = ["MLLocator", "RangeMultilaterationLocator", "StrongestKLocator", "WAPMLocator"]
 

@@ -79,17 +79,15 @@ import numpy.typing as npt
 from scipy.optimize import least_squares
 
 from services.tracking.localization.ranging import (
-    FloatArray,
     horizontal_range,
     log_range_sigma,
 )
 from services.tracking.localization.sparse import Readings
 from services.tracking.localization.wapm import (
-    BoolArray,
     Fixes,
-    IntArray,
     wapm_fix,
 )
+from shared.arrays import BoolArray, FloatArray, IntArray
 from shared.roads import RoadNetwork
 
 __all__ = [

@@ -34,6 +34,8 @@ import math
 import numpy as np
 import numpy.typing as npt
 
+from shared.arrays import FloatArray
+
 __all__ = [
     "MIN_DISTANCE_M",
     "FloatArray",
@@ -44,7 +46,6 @@ __all__ = [
     "slant_distance",
 ]
 
-FloatArray = npt.NDArray[np.float64]
 ArrayLike = npt.ArrayLike
 
 MIN_DISTANCE_M = 0.1

@@ -18,12 +18,12 @@ import numpy.typing as npt
 from services.tracking.localization.base import (
     ChannelParams,
     FixBatch,
-    FloatArray,
     Locator,
     Rssi,
 )
 from services.tracking.localization.multilateration import road_ml_fix
 from services.tracking.localization.sparse import Readings
+from shared.arrays import FloatArray
 from shared.roads import RoadNetwork
 
 __all__ = ["RoadMLLocator", "RoadProjectionLocator"]

@@ -47,8 +47,8 @@ from typing import Literal, overload
 import numpy as np
 import numpy.typing as npt
 
-from services.tracking.localization.ranging import FloatArray
 from services.tracking.localization.sparse import Readings
+from shared.arrays import BoolArray, FloatArray, IntArray
 
 __all__ = [
     "BoolArray",
@@ -60,8 +60,6 @@ __all__ = [
     "wapm_fix",
 ]
 
-BoolArray = npt.NDArray[np.bool_]
-IntArray = npt.NDArray[np.intp]
 WapmWeights = Literal["linear", "study"]
 
 _LN10_10 = math.log(10.0) / 10.0

@@ -18,8 +18,9 @@ import numpy as np
 from services.tracking.filters import BatchedKF1D
 from services.tracking.lifecycle import TrackRecord
 from services.tracking.localization.base import FixBatch
-from services.tracking.motion.base import Correction, FloatArray, Gate, IntArray, Kinematics
+from services.tracking.motion.base import Correction, Kinematics, Round
 from services.tracking.snapshot import PartState
+from shared.arrays import FloatArray, IntArray
 from shared.roads import RoadNetwork
 
 __all__ = ["AlongRoadMotion"]
@@ -76,14 +77,8 @@ class AlongRoadMotion:
             changes += 1
         return changes
 
-    def correct(
-        self,
-        tracks: Sequence[TrackRecord],
-        fx: FixBatch,
-        rows: IntArray,
-        dt: FloatArray,
-        gate: Gate,
-    ) -> Correction:
+    def correct(self, r: Round) -> Correction:
+        tracks, fx, rows, dt, gate = r.tracks, r.fx, r.rows, r.dt, r.gate
         bank = self.bank
         slots = np.array([t.slot for t in tracks], dtype=np.int64)
         ok = fx.ok[rows].copy()

@@ -14,21 +14,28 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
-import numpy as np
-import numpy.typing as npt
-
 from services.tracking.lifecycle import TrackRecord
 from services.tracking.localization.base import FixBatch
 from services.tracking.snapshot import PartState
+from shared.arrays import BoolArray, FloatArray, IntArray
 
-__all__ = ["Correction", "Gate", "Kinematics", "MotionModel"]
+__all__ = ["Correction", "Gate", "Kinematics", "MotionModel", "Round"]
 
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.int64]
-BoolArray = npt.NDArray[np.bool_]
 
 # which fixes are outliers, given the tracks and the fixes' normalised innovations squared
 Gate = Callable[[Sequence[TrackRecord], FloatArray], BoolArray]
+
+
+@dataclass(frozen=True)
+class Round:
+    """One round of a batch for a motion model: ``tracks`` and their fixes
+    ``fx[rows]``, the time since each track's last update, and the gate on innovations."""
+
+    tracks: Sequence[TrackRecord]
+    fx: FixBatch
+    rows: IntArray
+    dt: FloatArray
+    gate: Gate
 
 
 @dataclass(frozen=True)
@@ -69,15 +76,9 @@ class MotionModel(Protocol):
         """Free a track's slot."""
         ...
 
-    def correct(
-        self,
-        tracks: Sequence[TrackRecord],
-        fx: FixBatch,
-        rows: IntArray,
-        dt: FloatArray,
-        gate: Gate,
-    ) -> Correction:
-        """Predict each track over ``dt`` and update it with its fix where ``gate`` allows."""
+    def correct(self, r: Round) -> Correction:
+        """Predict each track over ``r.dt`` and update it with its fix where ``r.gate``
+        allows."""
         ...
 
     def coast(self, slots: IntArray, dt: FloatArray) -> None:

@@ -8,8 +8,9 @@ import numpy as np
 
 from services.tracking.lifecycle import TrackRecord
 from services.tracking.localization.base import FixBatch
-from services.tracking.motion.base import Correction, FloatArray, Gate, IntArray, Kinematics
+from services.tracking.motion.base import Correction, Kinematics, Round
 from services.tracking.snapshot import PartState
+from shared.arrays import FloatArray, IntArray
 
 __all__ = ["RawMotion"]
 
@@ -26,14 +27,8 @@ class RawMotion:
     def release(self, slot: int) -> None:
         return None
 
-    def correct(
-        self,
-        tracks: Sequence[TrackRecord],
-        fx: FixBatch,
-        rows: IntArray,
-        dt: FloatArray,
-        gate: Gate,
-    ) -> Correction:
+    def correct(self, r: Round) -> Correction:
+        fx, rows = r.fx, r.rows
         ok = fx.ok[rows].copy()
         return Correction(ok=ok, accepted=ok)
 
