@@ -19,7 +19,6 @@ import subprocess
 import tempfile
 import time
 from pathlib import Path
-from types import TracebackType
 from typing import Literal, Self
 
 from bench.procs import free_port, port_open
@@ -101,12 +100,7 @@ class PrivatePostgres:
         self.start()
         return self
 
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
+    def __exit__(self, *exc_info: object) -> None:
         self.stop("immediate")
         if self._tmp is not None:
             shutil.rmtree(self._tmp, ignore_errors=True)
