@@ -142,6 +142,21 @@ class IMMBank(Protocol):
 # -- per-model kernels on component-major arrays: x (5, k), P (15, k), dt (k,) -------------
 
 
+def _add_position_noise(P: FloatArray, t: FloatArray, T: FloatArray) -> None:
+    """``P += G q G'`` for the position-velocity blocks of both axes, given ``t = T^2 q``
+    (G = [T^2/2, T]' per axis): ``t`` is scaled in place."""
+    P[P11] += t
+    P[P33] += t
+    t *= T
+    t *= 0.5
+    P[P01] += t
+    P[P23] += t
+    t *= T
+    t *= 0.5
+    P[P00] += t
+    P[P22] += t
+
+
 def _predict_cv(x: FloatArray, P: FloatArray, T: FloatArray, q: float) -> None:
     """CV prediction in place (omega and its covariance zeroed where ``T > 0``)."""
     zero = T == 0.0
@@ -180,16 +195,7 @@ def _predict_cv(x: FloatArray, P: FloatArray, T: FloatArray, q: float) -> None:
         x[4] = 0.0
     # Q = G q G'
     np.multiply(T2, q, out=t)
-    P[P11] += t
-    P[P33] += t
-    t *= T
-    t *= 0.5
-    P[P01] += t
-    P[P23] += t
-    t *= T
-    t *= 0.5
-    P[P00] += t
-    P[P22] += t
+    _add_position_noise(P, t, T)
 
 
 def _hold_rate(x: FloatArray, P: FloatArray, T: FloatArray, rate: float) -> None:
@@ -281,18 +287,8 @@ def _predict_ct(x: FloatArray, P: FloatArray, T: FloatArray, qa: float, qw: floa
     P[_OFF[4] :] = M[:, 4]
     # Q = G diag(qa, qa, qw) G'
     T2 = T * T
-    t = T2 * qa
-    P[P11] += t
-    P[P33] += t
     P[P44] += T2 * qw
-    t *= T
-    t *= 0.5
-    P[P01] += t
-    P[P23] += t
-    t *= T
-    t *= 0.5
-    P[P00] += t
-    P[P22] += t
+    _add_position_noise(P, T2 * qa, T)
 
 
 def _update_model(
