@@ -72,7 +72,7 @@ from services.tracking.filters.models import (
     fixed_turn_rate,
     model_family,
 )
-from services.tracking.filters.slots import SlotPool, grown
+from services.tracking.filters.slots import SlotBank, SlotPool
 from services.tracking.snapshot import PartState
 from shared.arrays import FloatArray, IntArray
 
@@ -400,8 +400,10 @@ def _moment_match(x: FloatArray, P: FloatArray, w: FloatArray) -> tuple[FloatArr
     return xc, Pc
 
 
-class BatchedIMM:
+class BatchedIMM(SlotBank):
     """IMM CV/CT (or a plain KF-CV / EKF-CT) over many track slots, vectorized."""
+
+    _banked = ("_x", "_P", "_mu", "_cbar")
 
     def __init__(self, params: IMMParams, capacity: int = 1024) -> None:
         self._params = params
@@ -424,20 +426,6 @@ class BatchedIMM:
     def params(self) -> IMMParams:
         """The parameters of the filters."""
         return self._params
-
-    @property
-    def capacity(self) -> int:
-        """The number of slots currently held (grows on demand)."""
-        return self._slots.capacity
-
-    def allocate(self, n: int) -> IntArray:
-        """Reserve ``n`` free slots (lowest first); grows the storage if needed."""
-        idx, cap = self._slots.take(n)
-        self._x = grown(self._x, cap)
-        self._P = grown(self._P, cap)
-        self._mu = grown(self._mu, cap)
-        self._cbar = grown(self._cbar, cap)
-        return idx
 
     def release(self, idx: npt.ArrayLike) -> None:
         """Free slots for reuse."""

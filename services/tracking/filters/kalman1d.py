@@ -18,15 +18,17 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from services.tracking.filters.slots import SlotPool, grown
+from services.tracking.filters.slots import SlotBank, SlotPool
 from services.tracking.snapshot import PartState
 from shared.arrays import FloatArray, IntArray
 
 __all__ = ["BatchedKF1D"]
 
 
-class BatchedKF1D:
+class BatchedKF1D(SlotBank):
     """Nearly-constant-velocity KFs along roads, one per slot, vectorized."""
+
+    _banked = ("_x", "_P")
 
     def __init__(self, sigma_mps2: float, capacity: int = 1024) -> None:
         if not (np.isfinite(sigma_mps2) and sigma_mps2 > 0.0):
@@ -36,18 +38,6 @@ class BatchedKF1D:
         self._x: FloatArray = np.zeros((2, cap))
         self._P: FloatArray = np.zeros((3, cap))
         self._slots = SlotPool(cap)
-
-    @property
-    def capacity(self) -> int:
-        """The number of slots currently held (grows on demand)."""
-        return self._slots.capacity
-
-    def allocate(self, n: int) -> IntArray:
-        """Reserve ``n`` free slots (lowest first); grows the storage if needed."""
-        idx, cap = self._slots.take(n)
-        self._x = grown(self._x, cap)
-        self._P = grown(self._P, cap)
-        return idx
 
     def release(self, idx: npt.ArrayLike) -> None:
         """Free slots for reuse."""

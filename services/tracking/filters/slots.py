@@ -7,7 +7,7 @@ import numpy.typing as npt
 
 from shared.arrays import FloatArray, IntArray
 
-__all__ = ["SlotPool", "grown"]
+__all__ = ["SlotBank", "SlotPool", "grown"]
 
 
 class SlotPool:
@@ -48,3 +48,23 @@ def grown(a: FloatArray, capacity: int) -> FloatArray:
     out = np.zeros((*a.shape[:-1], capacity))
     out[..., : a.shape[-1]] = a
     return out
+
+
+class SlotBank:
+    """A filter bank's slots: the state arrays named in ``_banked`` (the slot on their
+    last axis) grow together when slots are taken."""
+
+    _banked: tuple[str, ...] = ()
+    _slots: SlotPool
+
+    @property
+    def capacity(self) -> int:
+        """The number of slots currently held (grows on demand)."""
+        return self._slots.capacity
+
+    def allocate(self, n: int) -> IntArray:
+        """Reserve ``n`` free slots (lowest first); grows the storage if needed."""
+        idx, cap = self._slots.take(n)
+        for name in self._banked:
+            setattr(self, name, grown(getattr(self, name), cap))
+        return idx
