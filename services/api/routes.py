@@ -580,7 +580,8 @@ async def ngsi_entities(
     site, zones, spot_views = await _ngsi_views(state, parking, types)
     out: list[dict[str, Any]] = []
     if "OffStreetParking" in types:
-        out.append(sd.offstreet_parking(site, zones, rep))
+        status = (await parking.site()).status  # parking's rule, with its hysteresis
+        out.append(sd.offstreet_parking(site, zones, rep, status=status))
     if "ParkingGroup" in types:
         out.extend(sd.parking_group(site.site, z, rep) for z in zones)
     if "ParkingSpot" in types:
@@ -620,7 +621,8 @@ async def ngsi_entity(
         return _ngsi_error(404, "ResourceNotFound", f"no entity {entity_id!r}")
     site, zones, spot_views = await _ngsi_views(state, parking, {kind})
     if kind == "OffStreetParking":
-        found = [sd.offstreet_parking(site, zones, rep)]
+        status = (await parking.site()).status  # parking's rule, with its hysteresis
+        found = [sd.offstreet_parking(site, zones, rep, status=status)]
     elif kind == "ParkingGroup":
         found = [sd.parking_group(site.site, z, rep) for z in zones]
     else:

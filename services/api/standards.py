@@ -50,8 +50,6 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from services.parking.zones import ZoneConfig, ZoneStatus, next_status
-
 if TYPE_CHECKING:
     from shared.contracts import SpotState, ZoneState
     from shared.site import Site
@@ -107,7 +105,6 @@ SPOT_CATEGORY: tuple[str, ...] = ("offStreet",)  # the spots of an OffStreetPark
 GROUP_CATEGORY: tuple[str, ...] = ("offStreet",)
 SITE_CATEGORY: tuple[str, ...] = ("parkingLot",)
 DETECTION: tuple[str, ...] = ("singleSpaceDetection",)  # one sensor under every spot
-_STATUS_CONFIG = ZoneConfig()
 
 
 # ---------------------------------------------------------------------------- inputs
@@ -503,19 +500,15 @@ def offstreet_parking(
 ) -> Entity:
     """The ``OffStreetParking`` entity of the site: the sums of its zones.
 
-    ``status`` is the site's own (e.g. the parking service's site counter, with its
-    hysteresis); by default it is derived from the summed counts with the default
-    thresholds of ``services.parking.zones.ZoneConfig``. ``observedAt`` is the latest
-    zone time.
+    ``status`` is the site's own, as the parking service's site counter gives it (the
+    thresholds and hysteresis are parking's rule): without it the entity has no status.
+    ``observedAt`` is the latest zone time.
     """
     total = sum(z.total for z in zones)
     free = sum(z.free for z in zones)
     occupied = sum(z.occupied for z in zones)
     closed = sum(z.closed for z in zones)
-    known = free + occupied
     site_status: str | None = status
-    if site_status is None and known:
-        site_status = next_status(ZoneStatus.SPACES_AVAILABLE, free, occupied, _STATUS_CONFIG).value
     times = [z.ts_ms for z in zones if z.ts_ms is not None]
     ts_ms = max(times) if times else None
     ring = _hull_lonlat([(lon, lat) for z in zones for lat, lon in z.polygon_latlon])
@@ -540,7 +533,7 @@ def offstreet_parking(
         free=free,
         occupied=occupied,
         closed=closed,
-        occupancy=occupied / known if known else 0.0,
+        occupancy=occupied / (free + occupied) if free + occupied else 0.0,
         status=site_status,
         ts_ms=ts_ms,
     )
@@ -555,9 +548,12 @@ def ngsi_ld_entities(
     spots: Iterable[SpotView],
     zones: Sequence[ZoneView],
     rep: Representation = NORMALIZED_LD,
+    *,
+    status: ZoneStatusName | None = None,
 ) -> list[Entity]:
-    """Every entity of the site: its OffStreetParking, then its groups, then its spots."""
-    out = [offstreet_parking(site, zones, rep)]
+    """Every entity of the site: its OffStreetParking (with the site's ``status``), then
+    its groups, then its spots."""
+    out = [offstreet_parking(site, zones, rep, status=status)]
     out.extend(parking_group(site.site, z, rep) for z in zones)
     out.extend(parking_spot(site.site, s, rep) for s in spots)
     return out

@@ -454,8 +454,8 @@ def test_status_mapping(site: Site) -> None:
         assert "status" not in z2 and "occupancy" not in z2
         assert z2["availableSpotNumber"] == 0 and z2["totalSpotNumber"] == 10
     s = sd.site_view(site)
-    assert sd.offstreet_parking(s, by_name["mixed"], KV)["status"] == ["spacesAvailable"]
-    assert "status" not in sd.offstreet_parking(s, by_name["fresh"], KV)
+    # the site's status is the parking service's to give, never recomputed here
+    assert "status" not in sd.offstreet_parking(s, by_name["mixed"], KV)
     assert sd.offstreet_parking(s, by_name["mixed"], KV, status="almostFull")["status"] == [
         "almostFull"
     ]
@@ -622,7 +622,7 @@ def test_counts_are_preserved_and_add_up(zones: tuple[sd.ZoneView, ...]) -> None
         assert group.get("totalSpotNumber", 0) == z.total
         assert errors("ParkingGroup", group) == []
         assert _collapse(sd.parking_group("city", z, NORM)) == group
-    whole = sd.offstreet_parking(SITE, zones, KV)
+    whole = sd.offstreet_parking(SITE, zones, KV, status="full")
     assert errors("OffStreetParking", whole) == []
     assert whole["availableSpotNumber"] == sum(z.free for z in zones)
     assert whole["occupiedSpotNumber"] == sum(z.occupied for z in zones)
@@ -630,10 +630,8 @@ def test_counts_are_preserved_and_add_up(zones: tuple[sd.ZoneView, ...]) -> None
     known = whole["availableSpotNumber"] + whole["occupiedSpotNumber"]
     if known:
         assert math.isclose(whole["occupancy"], whole["occupiedSpotNumber"] / known)
-        assert whole["status"][0] in ("spacesAvailable", "almostFull", "full", "closed")
-        if whole["availableSpotNumber"] == 0:
-            assert whole["status"] == ["full"]
-    normalized = sd.offstreet_parking(SITE, zones, NORM)
+        assert whole["status"] == ["full"]  # as given
+    normalized = sd.offstreet_parking(SITE, zones, NORM, status="full")
     assert _collapse(normalized) == whole
     times = [z.ts_ms for z in zones if z.ts_ms is not None]
     if times:

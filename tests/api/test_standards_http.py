@@ -33,6 +33,9 @@ async def test_ngsi_ld_entities_over_http(tmp_path: Path) -> None:
         assert sum(g["availableSpotNumber"] for g in by_type["ParkingGroup"]) == 2
         (site,) = by_type["OffStreetParking"]
         assert site["availableSpotNumber"] == 2 and site["totalSpotNumber"] == 20
+        # the site's status is the parking service's (its thresholds and hysteresis)
+        summary = (await c.get(f"/api/v1/sites/{SITE.id}", headers=op)).json()
+        assert summary["status"] == "almostFull" and site["status"] == [summary["status"]]
         # normalized, with the @context in the body
         ld = await c.get(
             "/ngsi-ld/v1/entities",
