@@ -12,6 +12,7 @@ NGSI-v2 normalized (``Text`` / ``geo:json`` / ``metadata.timestamp``), not NGSI-
 
 from __future__ import annotations
 
+import gzip
 import json
 import math
 import re
@@ -38,10 +39,9 @@ from services.parking.zones import ZoneCounter
 from shared.contracts import SpotState, ZoneState
 from shared.site import Site
 
-ROOT = Path(__file__).resolve().parents[2]
-SHARED = ROOT.parent / "shared"
-SDM = SHARED / "schemas" / "smart-data-models"
-XSD = SHARED / "schemas" / "datex2" / "DATEXIISchema_2_2_3.xsd"
+SCHEMAS = Path(__file__).resolve().parents[1] / "fixtures" / "schemas"  # see its README
+SDM = SCHEMAS / "smart-data-models"
+XSD = SCHEMAS / "datex2" / "DATEXIISchema_2_2_3.xsd.gz"
 NS = {"d": sd.DATEX_NAMESPACE}
 XSI_TYPE = "{http://www.w3.org/2001/XMLSchema-instance}type"
 TYPES = ("ParkingSpot", "ParkingGroup", "OffStreetParking")
@@ -130,7 +130,7 @@ def ngsi_type_in_schema(kind: str, attr: str) -> str | None:
 
 @cache
 def datex() -> xmlschema.XMLSchema:
-    return xmlschema.XMLSchema(str(XSD))
+    return xmlschema.XMLSchema(gzip.decompress(XSD.read_bytes()).decode("utf-8"))
 
 
 def errors(kind: str, entity: dict[str, Any]) -> list[str]:
@@ -466,12 +466,12 @@ def test_rendering_thousands_of_spots_is_fast() -> None:
         sd.SpotView(f"P{i}", f"Z{i % 50}", "free", T0 + i, 41.5 + i * 1e-6, 2.1)
         for i in range(5000)
     ]
-    start = time.perf_counter()
+    start = time.process_time()  # CPU time: the machine's other load does not count
     for rep in (NORM_LD, KV):
         out = [sd.parking_spot("city", v, rep) for v in views_]
-    elapsed = time.perf_counter() - start
+    elapsed = time.process_time() - start
     assert len(out) == 5000
-    assert elapsed < 1.0, elapsed  # about 30 ms here
+    assert elapsed < 1.0, elapsed  # about 0.1 s of CPU here
 
 
 # ----------------------------------------------------------------------- DATEX II

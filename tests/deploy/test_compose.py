@@ -31,7 +31,7 @@ from services.launcher import platform_services
 from services.runtime.bus import BusSettings
 
 ROOT = Path(__file__).resolve().parents[2]
-SCHEMA = ROOT.parent / "shared" / "schemas" / "compose-spec.json"
+SCHEMA = ROOT / "tests" / "fixtures" / "schemas" / "compose-spec.json"  # see its README
 COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
 ENV = {k: v for k, v in dotenv_values(ROOT / ".env.example").items() if v is not None}
 OURS = {
