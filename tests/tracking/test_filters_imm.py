@@ -8,9 +8,17 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.linalg import solve_discrete_are
 
 from bench.speed import TurningScenario, make_turning_scenario
 from services.tracking.filters import BatchedIMM, IMMBank, IMMParams
+from services.tracking.filters.models import (
+    MEASUREMENT_MATRIX,
+    ct_jacobian,
+    ct_process_noise,
+    cv_process_noise,
+    cv_transition_matrix,
+)
 from services.tracking.filters.reference import ReferenceBank
 
 BankFactory = Callable[[IMMParams, int], IMMBank]
@@ -415,26 +423,66 @@ def straight_run(
     return x, pos + vel * (steps * dt), vel, np.array(mus)
 
 
+def slowest_mode(params: IMMParams, speed_mps: float, dt: float) -> float:
+    """The largest closed-loop pole of the models in use, in steady state on a straight track.
+
+    Each model is linearised on the true track (CV on its four kinematic states; the CT
+    EKF at ``omega = 0`` and the target's speed, where its turn-rate mode is the slow one:
+    the rate is seen only through the bend it would give the reports, against the
+    acceleration noise), its steady-state prior covariance taken from the discrete
+    algebraic Riccati equation with the filter's ``R = 4 I``, and the spectral radius of
+    ``(I - K H) F`` is the factor by which a noiseless error shrinks per step.
+    """
+    H = MEASUREMENT_MATRIX
+    R = np.eye(2) * 4.0
+    worst = 0.0
+    for model in params.models:
+        if model == "cv":
+            keep = [0, 1, 2, 3]
+            F = cv_transition_matrix(dt)
+            Q = cv_process_noise(dt, params.sigma_cv_mps2)
+        else:
+            keep = [0, 1, 2, 3, 4]
+            F = ct_jacobian(np.array([0.0, speed_mps, 0.0, 0.0, 0.0]), dt)
+            Q = ct_process_noise(dt, params.sigma_ct_mps2, params.sigma_omega_radps2)
+        F, Q, Hk = F[np.ix_(keep, keep)], Q[np.ix_(keep, keep)], H[:, keep]
+        P = solve_discrete_are(F.T, Hk.T, Q, R)
+        K = P @ Hk.T @ np.linalg.inv(Hk @ P @ Hk.T + R)
+        A = (np.eye(len(keep)) - K @ Hk) @ F
+        worst = max(worst, float(np.abs(np.linalg.eigvals(A)).max()))
+    return worst
+
+
+CONVERGED = 1e-6  # m, m/s, rad/s; the round-off floor is ~1e-11 (positions of 1e4 m)
+INITIAL_ERROR = 20.0  # the start: ~5 m in position, the whole velocity (up to 17 m/s)
+TRANSIENT = 10.0  # margin for the transient before the steady state and the IMM mixing
+MAX_STEPS = 4000
+
+
 @settings(max_examples=12, deadline=None)
 @given(params=converging_params_st, seed=st.integers(0, 2**31), dt=st.floats(0.3, 2.0))
 def test_noiseless_constant_velocity_target_converges(
     impl: str, params: IMMParams, seed: int, dt: float
 ) -> None:
-    """The error decays geometrically, at a rate of about sqrt(lambda) per step.
+    """The error shrinks at least by the slowest closed-loop pole ``rho`` per step.
 
-    ``lambda = sigma T^2 / sigma_r`` is the tracking index (sigma the smallest acceleration
-    noise of the models in use, sigma_r = 2 m the assumed measurement noise): a filter that
-    trusts its model much more than the measurements converges slowly, so the run is long
-    enough to reduce a ~10 m initial error to 1e-7 m (and at least 300 steps: the IMM also
-    has to settle the turn rate).
+    ``rho`` comes from ``slowest_mode`` for the slowest of the targets, and the run is long
+    enough for ``TRANSIENT * INITIAL_ERROR * rho^steps`` to fall below ``CONVERGED`` (at
+    least 300 steps: the IMM also settles its mode probabilities). For the CV model ``rho``
+    is about ``1 - sqrt(lambda / 2)`` with ``lambda = sigma T^2 / sigma_r`` the tracking
+    index; with a CT model the turn rate is slower to settle when its rate noise is small
+    against its acceleration noise, or the target slow. A run that would need more than
+    ``MAX_STEPS`` is held to the envelope at ``MAX_STEPS`` instead.
     """
-    sig = {"cv": params.sigma_cv_mps2, "ct": params.sigma_ct_mps2}
-    lam = min(sig[m] for m in params.models) * dt * dt / 2.0
-    steps = int(min(1500, max(300.0, np.ceil(40.0 / np.sqrt(lam)))))
+    _, _, targets, _ = straight_run(impl, params, seed, 1, dt)  # the seed's targets
+    rho = max(slowest_mode(params, float(np.hypot(*v)), dt) for v in targets)
+    need = np.log(TRANSIENT * INITIAL_ERROR / CONVERGED) / -np.log(rho)
+    steps = int(min(MAX_STEPS, max(300.0, np.ceil(need))))
+    bound = max(CONVERGED, TRANSIENT * INITIAL_ERROR * rho**steps)
     x, pos, vel, _ = straight_run(impl, params, seed, steps, dt)
-    assert np.abs(x[:, H_IDX] - pos).max() < 1e-6
-    assert np.abs(x[:, [1, 3]] - vel).max() < 1e-6
-    assert np.abs(x[:, 4]).max() < 1e-6
+    assert np.abs(x[:, H_IDX] - pos).max() < bound
+    assert np.abs(x[:, [1, 3]] - vel).max() < bound
+    assert np.abs(x[:, 4]).max() < bound
 
 
 @settings(max_examples=12, deadline=None)
