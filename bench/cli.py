@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from importlib.util import find_spec
 from pathlib import Path
 from typing import Annotated
 
@@ -10,7 +11,14 @@ import orjson
 import typer
 from rich.console import Console
 
-from bench.hostile import register as register_hostile
+# the bench extra (pyproject.toml); without it `parkwise` has no bench command
+# (services/cli.py skips an ImportError here). Found, not imported: every command pays this.
+BENCH_EXTRA = ("aiohttp", "filterpy", "httpx", "matplotlib", "websockets")
+_MISSING = [m for m in BENCH_EXTRA if find_spec(m) is None]
+if _MISSING:
+    raise ImportError(f"the bench extra is not installed (no {', '.join(_MISSING)})")
+
+from bench.hostile import register as register_hostile  # noqa: E402
 
 __all__ = ["bench_app", "emit_json_line"]
 

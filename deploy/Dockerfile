@@ -14,6 +14,10 @@ FROM python:3.11-slim
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1
 WORKDIR /app
 
+# the locked runtime dependencies, exactly (`make lock` writes them from pyproject.toml)
+COPY requirements/runtime.txt ./requirements/
+RUN pip install --no-deps -r requirements/runtime.txt
+
 COPY pyproject.toml README.md ./
 COPY shared ./shared
 COPY gateway ./gateway
@@ -21,7 +25,9 @@ COPY services ./services
 COPY field ./field
 COPY deploy ./deploy
 COPY --from=web /app/web/dist ./web/dist
-RUN pip install -e . && python -m field.replay.demo /app/var/traces
+# the project alone (its dependencies are in); no bench/ and no bench extra: the image runs
+# the services, the feed and the replayer, and has no `parkwise bench`
+RUN pip install --no-deps -e . && python -m field.replay.demo /app/var/traces
 
 RUN useradd --system --uid 10001 parkwise && mkdir -p /app/var && chown -R parkwise /app/var
 USER parkwise

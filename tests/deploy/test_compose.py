@@ -178,3 +178,9 @@ def test_the_dockerfile_copies_what_exists_and_runs_parkwise() -> None:
         for src in sources:
             assert (ROOT / src).exists(), src
     assert 'ENTRYPOINT ["parkwise"]' in lines
+    # the runtime lock, exactly, then the project without resolving anything; no benchmarks
+    installs = [ln for ln in lines if ln.startswith("RUN pip install")]
+    assert installs[0] == "RUN pip install --no-deps -r requirements/runtime.txt", installs
+    assert all("--no-deps" in ln for ln in installs), installs
+    assert ["requirements/runtime.txt", "./requirements/"] in [ln.split()[1:] for ln in lines]
+    assert not any(src.startswith("bench") for sources in copies for src in sources)
