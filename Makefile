@@ -23,6 +23,8 @@ OTHER_PYTHONS  := $(foreach v,$(OTHER_VERSIONS),$(if $(call find_python,$(v)),$(
 # make test, make check and CI run Hypothesis derandomized (tests/conftest.py)
 export HYPOTHESIS_PROFILE ?= ci
 PYTEST := pytest -q -p no:cacheprovider
+# the unit tests share nothing but the CPU: one worker per core of this 2-core machine
+UNIT   := -m unit -n 2 --dist worksteal
 
 # the web clients: npm libraries from web/package-lock.json, built into web/dist
 WEB_DEPS  := web/node_modules/.installed-stamp
@@ -88,17 +90,18 @@ lint: $(STAMP)
 # the inner loop: lint, types and the unit tests (no processes, servers, browser or
 # database server; tests/conftest.py marks them by where they live)
 check: lint
-	$(VENV)/bin/$(PYTEST) -m unit
+	$(VENV)/bin/$(PYTEST) $(UNIT)
 
 # everything on Python 3.11, then the unit tests on the other versions the machine has
 test: lint setup
-	$(VENV)/bin/$(PYTEST)
+	$(VENV)/bin/$(PYTEST) $(UNIT)
+	$(VENV)/bin/$(PYTEST) -m integration
 	@$(MAKE) --no-print-directory test-pythons
 
 test-pythons: $(foreach v,$(OTHER_PYTHONS),.venv-$(v)/.installed-stamp)
 	@$(if $(OTHER_PYTHONS),,echo "no other Python of $(OTHER_VERSIONS) on this machine")
 	@set -e; for v in $(OTHER_PYTHONS); do \
-	  echo "unit tests on Python $$v"; .venv-$$v/bin/$(PYTEST) -m unit; done
+	  echo "unit tests on Python $$v"; .venv-$$v/bin/$(PYTEST) $(UNIT); done
 
 test-fast: setup
 	$(VENV)/bin/$(PYTEST) -m "not slow"

@@ -60,6 +60,16 @@ def _is_integration(path: Path) -> bool:
     return any(rel.startswith(p) if p.endswith("/") else rel == p for p in INTEGRATION)
 
 
+def pytest_ignore_collect(collection_path: Path, config: pytest.Config) -> bool | None:
+    """With ``-m unit`` (``make check``), integration files are not even imported."""
+    if config.getoption("markexpr", "") == "unit" and collection_path.is_relative_to(TESTS):
+        if collection_path.is_file() and _is_integration(collection_path):
+            return True
+        if collection_path.is_dir() and _is_integration(collection_path / "_"):
+            return True
+    return None
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
         kind = "integration" if _is_integration(item.path) else "unit"
