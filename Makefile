@@ -38,16 +38,17 @@ $(UV):
 	$(PYTHON) -m venv $(TOOLS)
 	$(TOOLS)/bin/pip install --quiet uv==$(UV_VERSION)
 
-# exactly the lock, then the project itself (editable, no dependencies of its own)
+# exactly the lock, compiled to bytecode at install as pip does (the first start of each
+# service would otherwise compile it, slowly and all at once), then the project itself
 $(STAMP): $(LOCK) pyproject.toml | $(UV)
 	@test -x $(PY) || $(UV) venv --quiet --python $(PYTHON) $(VENV)
-	$(UV) pip sync --quiet --python $(PY) $(LOCK)
+	$(UV) pip sync --quiet --compile-bytecode --python $(PY) $(LOCK)
 	$(UV) pip install --quiet --python $(PY) --no-deps -e .
 	@touch $(STAMP)
 
 .venv-%/.installed-stamp: $(LOCK) pyproject.toml | $(UV)
 	@test -x .venv-$*/bin/python || $(UV) venv --quiet --python "$(call find_python,$*)" .venv-$*
-	$(UV) pip sync --quiet --python .venv-$*/bin/python $(LOCK)
+	$(UV) pip sync --quiet --compile-bytecode --python .venv-$*/bin/python $(LOCK)
 	$(UV) pip install --quiet --python .venv-$*/bin/python --no-deps -e .
 	@touch $@
 
