@@ -25,4 +25,8 @@ class GatewaySettings(ServiceSettings):
         default=200_000, ge=1, description="Field messages queued before they are counted lost"
     )
     heartbeat_ms: int = Field(default=1_000, ge=10, le=60_000, description="Journal head period")
-    limits: GatewayLimits = Field(default_factory=GatewayLimits)
+    limits: GatewayLimits = Field(
+        default_factory=GatewayLimits,
+        description="What the gateway accepts (payload size, readings, RSSI range, clock skew,"
+        " sequence window, sources remembered), as JSON",
+    )

@@ -62,7 +62,7 @@ class ServiceSettings(BaseSettings):
         default="0",
         description="This instance's name: its liveliness token and stats; unique per service",
     )
-    log_level: LogLevel = "INFO"
+    log_level: LogLevel = Field(default="INFO", description="DEBUG, INFO, WARNING or ERROR")
     stats_interval_s: float = Field(
         default=10.0, gt=0, le=3600, description="How often the service logs its counters"
     )

@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import os
 import re
+from pathlib import Path
 
 import pytest
 
 from gateway.settings import GatewaySettings
 from services.api.settings import ApiSettings
 from services.parking.settings import ParkingSettings
+from services.runtime.bus import BusSettings
 from services.runtime.settings import SettingsError, load_settings
 from services.tracking.settings import TrackingSettings
 from shared.keys import SiteKeys
@@ -62,3 +64,11 @@ def test_bad_settings_are_refused_with_the_field_named(
 ) -> None:
     with pytest.raises(SettingsError, match=re.escape(named)):
         load_settings(cls, **given)
+
+
+def test_the_settings_page_names_every_setting() -> None:
+    page = (Path(__file__).resolve().parents[2] / "docs" / "settings.md").read_text()
+    for cls in (GatewaySettings, TrackingSettings, ParkingSettings, ApiSettings, BusSettings):
+        prefix = cls.model_config.get("env_prefix", "")
+        for name in cls.model_fields:
+            assert f"`{(prefix + name).upper()}`" in page, (cls.__name__, name)
