@@ -32,7 +32,7 @@ WEB_BUILD := web/dist/.built-stamp
 WEB_SRC   := web/build.mjs $(shell find web/src 2>/dev/null)
 CHROMIUM  ?= /usr/bin/chromium
 
-.PHONY: setup lint check test test-fast test-pythons lock run bench clean web browser clean-web
+.PHONY: setup lint check test test-all test-fast test-pythons lock run bench clean web browser clean-web
 
 $(UV):
 	$(PYTHON) -m venv $(TOOLS)
@@ -93,10 +93,14 @@ lint: $(STAMP)
 check: lint
 	$(VENV)/bin/$(PYTEST) $(UNIT)
 
-# everything on Python 3.11, then the unit tests on the other versions the machine has
+# everything on Python 3.11 (what CI runs)
 test: lint setup
 	$(VENV)/bin/$(PYTEST) $(UNIT)
 	$(VENV)/bin/$(PYTEST) -m integration
+
+# and the unit tests on the other versions the machine has: about 6 minutes more here,
+# which would take CI past its 15 until the suite is cheaper
+test-all: test
 	@$(MAKE) --no-print-directory test-pythons
 
 test-pythons: $(foreach v,$(OTHER_PYTHONS),.venv-$(v)/.installed-stamp)
