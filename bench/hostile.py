@@ -49,7 +49,6 @@ import contextlib
 import math
 import os
 import random
-import re
 import sys
 import tempfile
 import time
@@ -79,6 +78,7 @@ from shared.contracts import (
     RssiReport,
     validate,
 )
+from shared.ids import is_identifier as shared_is_identifier
 from shared.keys import SiteKeys, parse_meas, parse_occupancy_change, shard_of
 from shared.site import load_site
 
@@ -122,7 +122,6 @@ ODD_SOURCES = {
 Kind = Literal["rssi", "occupancy"]
 KINDS: tuple[Kind, ...] = ("rssi", "occupancy")
 Made = tuple[Kind, str, bytes]  # the key's kind, the key's station/sensor chunk, the payload
-_IDENT = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.:-]{0,63}")  # shared.contracts.Identifier
 _PH = "@@PH@@"  # a placeholder string, replaced by raw JSON text after serialisation
 _PH_BYTES = b'"' + _PH.encode() + b'"'
 
@@ -133,7 +132,7 @@ def _dumps(obj: object) -> bytes:
 
 def is_identifier(value: object) -> bool:
     """Whether ``value`` is a valid ``Identifier`` of the wire contracts."""
-    return isinstance(value, str) and _IDENT.fullmatch(value) is not None
+    return shared_is_identifier(value)
 
 
 def field_key(kind: Kind, source: str) -> str:

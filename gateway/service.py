@@ -25,7 +25,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import re
 from collections import Counter, deque
 from collections.abc import Callable
 from typing import Any
@@ -36,6 +35,7 @@ from gateway.validation import FieldValidator, Refusal
 from services.runtime.bus import Bus, BusError, Query, QueryRefused
 from services.runtime.clock import wall_ms
 from shared.contracts import JournalHead, Reject, encode
+from shared.ids import is_identifier
 from shared.keys import KeySpaceError, SiteKeys, parse_occupancy_report, parse_rssi_report
 from shared.site import Site
 
@@ -44,12 +44,11 @@ __all__ = ["GatewayService"]
 log = logging.getLogger("parkwise.gateway")
 
 # shared.contracts.Identifier: what a Reject may name as its source
-_IDENTIFIER = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.:-]{0,63}")
 
 
 def _reject_source(*candidates: str | None) -> str | None:
     """The first candidate that is an identifier (a Reject's source must be one), else None."""
-    return next((c for c in candidates if c and _IDENTIFIER.fullmatch(c)), None)
+    return next((c for c in candidates if c and is_identifier(c)), None)
 
 
 class GatewayService:

@@ -38,7 +38,6 @@ Pure: no I/O; the caller passes the gateway time ``now_ms``.
 
 from __future__ import annotations
 
-import re
 from collections import Counter, OrderedDict
 from collections.abc import Hashable
 from dataclasses import dataclass
@@ -49,6 +48,7 @@ import msgspec
 import orjson
 
 from shared.contracts import ContractError, OccupancyReport, RssiReport, validate
+from shared.ids import is_identifier
 from shared.site import Site
 
 __all__ = [
@@ -65,7 +65,6 @@ M = TypeVar("M", RssiReport, OccupancyReport)
 
 # shared.contracts.Identifier, checked on the fast path for the station and the vehicle (a
 # sensor id is checked against the site, whose ids are identifiers)
-_IDENTIFIER = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.:-]{0,63}")
 _Str64 = Annotated[str, msgspec.Meta(min_length=1, max_length=64)]
 
 
@@ -256,8 +255,8 @@ class FieldValidator:
             (station is not None and report.station != station)
             or len(report.readings) > lim.max_readings
             or not lim.max_past_skew_ms >= now_ms - report.ts_ms >= -lim.max_future_skew_ms
-            or _IDENTIFIER.fullmatch(report.station) is None
-            or _IDENTIFIER.fullmatch(report.vehicle) is None
+            or not is_identifier(report.station)
+            or not is_identifier(report.vehicle)
         ):
             return None
         lo, hi, known = lim.rssi_min_dbm, lim.rssi_max_dbm, self.sensors

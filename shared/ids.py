@@ -19,6 +19,7 @@ __all__ = [
     "IDENTIFIER_PATTERN",
     "ID_CHARS",
     "ID_MAX_LENGTH",
+    "SITE_ID_PATTERN",
     "Identifier",
     "is_identifier",
 ]
@@ -26,6 +27,10 @@ __all__ = [
 ID_CHARS = "A-Za-z0-9_.:-"  # a regex character class body
 ID_MAX_LENGTH = 64
 IDENTIFIER_PATTERN = rf"^[A-Za-z0-9][{ID_CHARS}]*$"  # with a length of 1 to ID_MAX_LENGTH
+
+# a site id is an identifier without ":": it stands inside NGSI-LD ids
+# (urn:ngsi-ld:<Type>:<site>:<item>), which are split on ":"
+SITE_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]*$"
 
 _IDENTIFIER = re.compile(IDENTIFIER_PATTERN)
 

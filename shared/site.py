@@ -30,6 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from pyproj import Transformer
 
 from shared.arrays import FloatArray
+from shared.ids import ID_MAX_LENGTH, IDENTIFIER_PATTERN, SITE_ID_PATTERN
 
 __all__ = [
     "Channel",
@@ -71,13 +72,13 @@ class Channel(_Strict):
 
 
 class _SiteHeader(_Strict):
-    id: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+    id: str = Field(min_length=1, max_length=ID_MAX_LENGTH, pattern=SITE_ID_PATTERN)
     name: str = Field(min_length=1)
     origin: _Origin
     channel: Channel
 
 
-_Id = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.:-]*$")
+_Id = Field(min_length=1, max_length=ID_MAX_LENGTH, pattern=IDENTIFIER_PATTERN)
 
 
 class _SensorProps(_Strict):

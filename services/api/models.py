@@ -7,6 +7,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from shared.contracts import PanelState, Reject, TrackEstimate, ZoneState
+from shared.ids import Identifier
 
 __all__ = [
     "AuditOut",
@@ -73,7 +74,7 @@ class PairIn(BaseModel):
         extra="forbid",
         json_schema_extra={"examples": [{"vehicle": "car-17", "code": "K3JD-Q7PA"}]},
     )
-    vehicle: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.:-]+$")
+    vehicle: Identifier
     code: str = Field(min_length=8, max_length=16, description="Shown by the in-vehicle unit")
 
 
