@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import sys
 from importlib.util import find_spec
 from pathlib import Path
 from typing import Annotated
 
-import orjson
 import typer
 from rich.console import Console
 
@@ -19,6 +17,7 @@ if _MISSING:
     raise ImportError(f"the bench extra is not installed (no {', '.join(_MISSING)})")
 
 from bench.hostile import register as register_hostile  # noqa: E402
+from services.console import emit_json_line  # noqa: E402
 
 __all__ = ["bench_app", "emit_json_line"]
 
@@ -26,12 +25,6 @@ bench_app = typer.Typer(
     help="Benchmarks: each prints a table and, last, one JSON line.", no_args_is_help=True
 )
 err = Console(stderr=True)
-
-
-def emit_json_line(payload: dict[str, object]) -> None:
-    """The last line of every benchmark: one JSON object on stdout."""
-    sys.stdout.write(orjson.dumps(payload).decode() + "\n")
-    sys.stdout.flush()
 
 
 @bench_app.command("speed")

@@ -10,9 +10,11 @@ terminal (CI logs).
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
+import orjson
 from rich.console import Console
 from rich.progress import (
     BarColumn,
@@ -23,7 +25,7 @@ from rich.progress import (
     TimeElapsedColumn,
 )
 
-__all__ = ["phase"]
+__all__ = ["emit_json_line", "phase"]
 
 
 @contextmanager
@@ -44,3 +46,9 @@ def phase(description: str, total: float | None = None) -> Iterator[Callable[...
             progress.update(task, advance=step, completed=completed, description=description)
 
         yield advance
+
+
+def emit_json_line(payload: dict[str, object]) -> None:
+    """The last line of a benchmark or a replay command: one JSON object on stdout."""
+    sys.stdout.write(orjson.dumps(payload).decode() + "\n")
+    sys.stdout.flush()

@@ -11,16 +11,15 @@ from __future__ import annotations
 
 import asyncio
 import signal
-import sys
 from collections.abc import Callable, Coroutine
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
-import orjson
 import typer
 from rich.console import Console
 
+from services.console import emit_json_line
 from services.runtime.bus import Bus, BusConnectError, BusSettings
 
 __all__ = ["SeqBase", "demo_traces_command", "record_command", "register", "replay_command"]
@@ -73,11 +72,6 @@ def _site_id(site: str) -> str:
         raise typer.BadParameter(f"no site file {site!r} and not a site id: {exc}") from exc
     err.print(f"[yellow]no site file {site!r}: taken as a site id[/]")
     return site
-
-
-def _emit_json_line(payload: dict[str, object]) -> None:
-    sys.stdout.write(orjson.dumps(payload).decode() + "\n")
-    sys.stdout.flush()
 
 
 def _settings(connect: list[str] | None) -> BusSettings:
@@ -179,7 +173,7 @@ def record_command(
         f"wrote {out}: {summary.records} records ({written}) in {summary.duration_s:.1f} s, "
         f"{summary.bytes} bytes; skipped: {skipped}; dropped {summary.dropped}"
     )
-    _emit_json_line(summary.as_dict())
+    emit_json_line(summary.as_dict())
 
 
 # --- replay ----------------------------------------------------------------------------
@@ -284,7 +278,7 @@ def replay_command(
         + (f", {summary.slips} slip(s) behind schedule" if summary.slips else "")
         + (", stopped" if summary.stopped else "")
     )
-    _emit_json_line(summary.as_dict())
+    emit_json_line(summary.as_dict())
 
 
 # --- demo traces -------------------------------------------------------------------------
@@ -301,4 +295,4 @@ def demo_traces_command(
 
     for name, path in ensure_demo_traces(directory or DEFAULT_DIR, force=force).items():
         err.print(f"{name}: {path}")
-        _emit_json_line({"demo_trace": name, "path": str(path)})
+        emit_json_line({"demo_trace": name, "path": str(path)})

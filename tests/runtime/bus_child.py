@@ -121,7 +121,8 @@ async def tick(bus: ZenohBus, key: str, period: float) -> None:
 
 def serve_token(args: argparse.Namespace) -> int:
     """The ``serve`` role: a token held by a service that ``serve`` runs."""
-    from services.runtime.service import configure_logging, serve
+    from services.runtime.logs import configure_logging
+    from services.runtime.service import serve
 
     async def main(bus: Bus) -> None:
         with bus.declare_token(args.key):
