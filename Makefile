@@ -69,11 +69,12 @@ $(WEB_BUILD): $(WEB_DEPS) $(WEB_SRC)
 web: $(WEB_BUILD)
 
 # Debian's chromium for the browser tests (tests/web), installed once when it is missing;
-# Playwright's own browser downloads are never used
+# Playwright's own browser downloads are never used; apt waits for a lock another install holds
+APT := DEBIAN_FRONTEND=noninteractive apt-get -q -o DPkg::Lock::Timeout=600
 browser:
 	@test -x $(CHROMIUM) || { \
 	  if [ "$$(id -u)" = 0 ]; then \
-	    apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium; \
+	    $(APT) update && $(APT) install -y chromium; \
 	  else \
 	    echo "chromium is missing: sudo apt-get install chromium (tests/web needs it)"; \
 	  fi; }
