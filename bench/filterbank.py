@@ -4,7 +4,7 @@ Every run is one slot of a ``BatchedIMM``: run ``r`` is stepped through its meas
 ``z[r, k]`` (positions, m) at times ``t[k]``; a NaN measurement is a missed update. The
 first valid measurement of a run initiates it (position from the measurement, velocity
 zero with a wide prior). Parameters are chosen by grid search on tuning runs that are
-never scored.
+never scored; the grid's parameter sets run side by side in one bank.
 """
 
 from __future__ import annotations
@@ -26,10 +26,13 @@ __all__ = [
     "kf1d_grid",
     "rmse_of",
     "run_bank",
+    "run_grid",
     "run_kf1d",
     "tune",
     "tune_kf1d",
 ]
+
+MAX_SLOTS = 20_000  # slots of one bank in ``run_grid``
 
 
 @dataclass(frozen=True)
@@ -52,26 +55,71 @@ def run_bank(
     init_omega_sigma: float = 0.3,
 ) -> BankRun:
     """Filter every run of ``z (R, K, 2)`` with covariances ``R (R, K, 2, 2)``."""
+    return run_grid([params], z, t_s, R, init_speed_sigma, init_omega_sigma)[0]
+
+
+def run_grid(
+    grid: Sequence[IMMParams],
+    z: FloatArray,
+    t_s: FloatArray,
+    R: FloatArray,
+    init_speed_sigma: float = 15.0,
+    init_omega_sigma: float = 0.3,
+) -> list[BankRun]:
+    """``run_bank`` of every parameter set of ``grid`` over the same runs: the sets with the
+    same models are stepped together in one bank, each on its own block of slots
+    (``BatchedIMM.assign``), up to ``MAX_SLOTS`` slots a bank."""
+    n_runs = z.shape[0]
+    per_bank = max(1, MAX_SLOTS // n_runs)
+    groups: dict[tuple[str, ...], list[int]] = {}
+    for i, p in enumerate(grid):
+        groups.setdefault(p.models, []).append(i)
+    out: dict[int, BankRun] = {}
+    for members in groups.values():
+        for lo in range(0, len(members), per_bank):
+            part = members[lo : lo + per_bank]
+            runs = _run_block(
+                [grid[i] for i in part], z, t_s, R, init_speed_sigma, init_omega_sigma
+            )
+            out.update(zip(part, runs, strict=True))
+    return [out[i] for i in range(len(grid))]
+
+
+def _run_block(
+    block: Sequence[IMMParams],
+    z: FloatArray,
+    t_s: FloatArray,
+    R: FloatArray,
+    init_speed_sigma: float,
+    init_omega_sigma: float,
+) -> list[BankRun]:
+    """The runs of ``z`` once for each parameter set of ``block`` (all of the same models),
+    in one bank: set ``b`` filters slots ``b R .. (b + 1) R - 1``."""
+    n_sets = len(block)
     n_runs, n_steps, _ = z.shape
-    bank = BatchedIMM(params, capacity=n_runs)
-    idx = bank.allocate(n_runs)
-    m = len(params.models)
-    xy = np.full((n_runs, n_steps, 2), np.nan)
-    vel = np.full((n_runs, n_steps, 2), np.nan)
-    P = np.full((n_runs, n_steps, 2, 2), np.nan)
-    nis = np.full((n_runs, n_steps), np.nan)
-    mu = np.full((n_runs, n_steps, m), np.nan)
-    valid = np.all(np.isfinite(z), axis=2)
-    first = np.argmax(valid, axis=1)
-    if not np.all(valid[np.arange(n_runs), first]):
+    valid1 = np.all(np.isfinite(z), axis=2)
+    first = np.argmax(valid1, axis=1)
+    if not np.all(valid1[np.arange(n_runs), first]):
         raise ValueError("every run needs at least one valid measurement")
     if np.any(first != first[0]):
         raise ValueError("runs must start on the same step")
+    z = np.tile(z, (n_sets, 1, 1))
+    R = np.tile(R, (n_sets, 1, 1, 1))
+    valid = np.tile(valid1, (n_sets, 1))
+    n = n_sets * n_runs
+    bank = BatchedIMM(block[0], capacity=n)
+    idx = bank.allocate(n)
+    for b, params in enumerate(block[1:], start=1):
+        bank.assign(idx[b * n_runs : (b + 1) * n_runs], params)
+    m = len(block[0].models)
+    xy = np.full((n, n_steps, 2), np.nan)
+    vel = np.full((n, n_steps, 2), np.nan)
+    P = np.full((n, n_steps, 2, 2), np.nan)
+    nis = np.full((n, n_steps), np.nan)
+    mu = np.full((n, n_steps, m), np.nan)
     # runs start together: step 0 initiates on the first measurement of each run
-    zf = z[np.arange(n_runs), first]
-    Rf = R[np.arange(n_runs), first]
-    x0, P0 = initial_state(zf, Rf, init_speed_sigma, init_omega_sigma)
     start = int(first[0])
+    x0, P0 = initial_state(z[:, start], R[:, start], init_speed_sigma, init_omega_sigma)
     bank.initiate(idx, x0, P0)
     last_t = t_s[start]
 
@@ -84,7 +132,7 @@ def run_bank(
 
     record(start)
     for k in range(start + 1, n_steps):
-        dt = np.full(n_runs, t_s[k] - last_t)
+        dt = np.full(n, t_s[k] - last_t)
         last_t = t_s[k]
         bank.predict(idx, dt)
         ok = valid[:, k]
@@ -95,7 +143,8 @@ def run_bank(
                 nis[ok, k] = bank.update(idx[ok], z[ok, k], R[ok, k])
             bank.skip(idx[~ok])
         record(k)
-    return BankRun(xy, vel, P, nis, mu)
+    rows = [slice(b * n_runs, (b + 1) * n_runs) for b in range(n_sets)]
+    return [BankRun(xy[r], vel[r], P[r], nis[r], mu[r]) for r in rows]
 
 
 def run_kf1d(
@@ -152,10 +201,10 @@ def tune(
 ) -> tuple[IMMParams, float, int]:
     """The parameters of ``grid`` with the lowest RMSE on the (tuning) runs given."""
     best: tuple[IMMParams, float] | None = None
-    n = 0
-    for params in grid:
-        n += 1
-        score = rmse_of(run_bank(params, z, t_s, R).xy, truth, skip)
+    grid = list(grid)
+    n = len(grid)
+    for params, run in zip(grid, run_grid(grid, z, t_s, R), strict=True):
+        score = rmse_of(run.xy, truth, skip)
         if np.isfinite(score) and (best is None or score < best[1]):
             best = (params, score)
     if best is None:

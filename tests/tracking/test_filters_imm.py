@@ -265,6 +265,76 @@ converging_params_st = st.one_of(
 any_params_st = st.one_of(converging_params_st, st.just(FIXED_BANK))
 
 
+def _run_alone(params: IMMParams, sc: TurningScenario, steps: int) -> tuple[np.ndarray, ...]:
+    bank = BatchedIMM(params, capacity=sc.x0.shape[0])
+    idx = bank.allocate(sc.x0.shape[0])
+    bank.initiate(idx, sc.x0, sc.P0)
+    for s in range(steps):
+        step(bank, idx, sc, s)
+    return bank.estimate(idx)
+
+
+@settings(max_examples=10, deadline=None)
+@given(sets=st.lists(params_st, min_size=2, max_size=4), seed=st.integers(0, 2**31))
+def test_assigned_parameters_run_as_separate_banks(sets: list[IMMParams], seed: int) -> None:
+    """Blocks of one bank given their own parameters run as banks of those parameters."""
+    n, steps = 12, 30
+    sc = make_turning_scenario(n, steps, seed=seed, p_miss=0.2, p_zero_dt=0.1)
+    bank = BatchedIMM(sets[0], capacity=4)  # grows while the blocks are allocated
+    blocks = [bank.allocate(n) for _ in sets]
+    for params, idx in zip(sets[1:], blocks[1:], strict=True):
+        bank.assign(idx, params)
+    for idx in blocks:
+        bank.initiate(idx, sc.x0, sc.P0)
+    for s in range(steps):
+        for idx in blocks:
+            step(bank, idx, sc, s)
+    for params, idx in zip(sets, blocks, strict=True):
+        for got, want in zip(bank.estimate(idx), _run_alone(params, sc, steps), strict=True):
+            np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+
+
+def test_assigned_parameters_of_many_models_and_their_lifecycle() -> None:
+    """Four models with other noises and transition per block; a released or new slot runs
+    the bank's own parameters again; a snapshot keeps the assignment; other models refused."""
+    n, steps = 10, 25
+    sc = make_turning_scenario(n, steps, seed=3, p_miss=0.1, p_zero_dt=0.05)
+    other = IMMParams.with_turns(
+        (8.0,), stay_cv=0.8, stay_ct=0.7, sigma_cv_mps2=0.3, sigma_ct_mps2=2.0
+    )
+    assert other.models == FIXED_BANK.models
+    bank = BatchedIMM(FIXED_BANK, capacity=2 * n)
+    own, assigned = bank.allocate(n), bank.allocate(n)
+    bank.assign(assigned, other)
+    copy = BatchedIMM(FIXED_BANK, capacity=1)
+    for s in range(steps):
+        if s == 0:
+            bank.initiate(own, sc.x0, sc.P0)
+            bank.initiate(assigned, sc.x0, sc.P0)
+        if s == steps // 2:  # a snapshot mid-run carries on identically
+            copy.import_state(bank.export_state())
+        for b in (bank, copy) if s >= steps // 2 else (bank,):
+            step(b, own, sc, s)
+            step(b, assigned, sc, s)
+    for idx, params in ((own, FIXED_BANK), (assigned, other)):
+        want = _run_alone(params, sc, steps)
+        for got in (bank.estimate(idx), copy.estimate(idx)):
+            for g, w in zip(got, want, strict=True):
+                np.testing.assert_allclose(g, w, rtol=1e-9, atol=1e-9)
+    bank.release(assigned)
+    again = bank.allocate(n)
+    assert np.array_equal(np.sort(again), np.sort(assigned))
+    bank.initiate(again, sc.x0, sc.P0)
+    bank.initiate(own, sc.x0, sc.P0)
+    for s in range(steps):
+        step(bank, own, sc, s)
+        step(bank, again, sc, s)
+    for g, w in zip(bank.estimate(again), bank.estimate(own), strict=True):
+        np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="the bank's models"):
+        bank.assign(own, IMMParams())
+
+
 @settings(max_examples=25, deadline=None)
 @given(
     params=any_params_st,

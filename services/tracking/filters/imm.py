@@ -46,6 +46,15 @@ Likelihoods in the log domain, ``log L_j = -(y' S^-1 y + log det S)/2 - log(2 pi
 
 A missed update (``skip``) keeps the predicted mode probabilities: ``mu <- cbar``.
 
+Parameters per slot (``assign``)
+--------------------------------
+Every slot runs the bank's ``IMMParams`` unless it is given its own with ``assign``: the
+same models, with other noises, transition matrix and prior. The noise variances, ``M`` and
+``mu0`` are then read per slot (``(3, k)``, ``(m, m, k)`` and ``(m, k)``) in the same
+kernels, so one bank runs many parameter sets side by side, as a grid search over the
+parameters does, at the cost of one. A slot allocated or released gets the bank's
+parameters back.
+
 Combined quantities: ``estimate`` is the ``mu``-weighted moment match
 ``x = sum_j mu_j x_j``, ``P = sum_j mu_j (P_j + (x_j - x)(x_j - x)')``. After ``predict`` the
 mode probabilities of the prior are ``cbar``, so ``predicted_measurement`` (and the NIS that
@@ -157,7 +166,10 @@ def _add_position_noise(P: FloatArray, t: FloatArray, T: FloatArray) -> None:
     P[P22] += t
 
 
-def _predict_cv(x: FloatArray, P: FloatArray, T: FloatArray, q: float) -> None:
+Noise = float | FloatArray  # one variance, or one per selected slot
+
+
+def _predict_cv(x: FloatArray, P: FloatArray, T: FloatArray, q: Noise) -> None:
     """CV prediction in place (omega and its covariance zeroed where ``T > 0``)."""
     zero = T == 0.0
     any_zero = bool(zero.any())
@@ -210,7 +222,7 @@ def _hold_rate(x: FloatArray, P: FloatArray, T: FloatArray, rate: float) -> None
         P[P04:] *= ~live
 
 
-def _predict_ct(x: FloatArray, P: FloatArray, T: FloatArray, qa: float, qw: float) -> None:
+def _predict_ct(x: FloatArray, P: FloatArray, T: FloatArray, qa: Noise, qw: Noise) -> None:
     """CT (EKF) prediction in place, Jacobian at the current (mixed) state."""
     vx = x[1]
     vy = x[3]
@@ -403,7 +415,7 @@ def _moment_match(x: FloatArray, P: FloatArray, w: FloatArray) -> tuple[FloatArr
 class BatchedIMM(SlotBank):
     """IMM CV/CT (or a plain KF-CV / EKF-CT) over many track slots, vectorized."""
 
-    _banked = ("_x", "_P", "_mu", "_cbar")
+    _banked: tuple[str, ...] = ("_x", "_P", "_mu", "_cbar")
 
     def __init__(self, params: IMMParams, capacity: int = 1024) -> None:
         self._params = params
@@ -412,6 +424,7 @@ class BatchedIMM(SlotBank):
         self._M: FloatArray = np.array(params.transition, dtype=float)
         self._mu0: FloatArray = np.array(params.mu0, dtype=float)
         self._cbar0: FloatArray = self._mu0 @ self._M
+        self._q: FloatArray = _variances(params)
         cap = max(int(capacity), 1)
         m = self._m
         self._x: FloatArray = np.zeros((m, STATE_DIM, cap))
@@ -419,6 +432,12 @@ class BatchedIMM(SlotBank):
         self._mu: FloatArray = np.zeros((m, cap))
         self._cbar: FloatArray = np.zeros((m, cap))
         self._slots = SlotPool(cap)
+        # per-slot parameters, once ``assign`` is used: variances (3, cap), M (m, m, cap)
+        # and mu0 (m, cap)
+        self._per_slot = False
+        self._slot_q: FloatArray = np.zeros((3, 0))
+        self._slot_M: FloatArray = np.zeros((m, m, 0))
+        self._slot_mu0: FloatArray = np.zeros((m, 0))
 
     # -- slots ---------------------------------------------------------------------------
 
@@ -426,6 +445,13 @@ class BatchedIMM(SlotBank):
     def params(self) -> IMMParams:
         """The parameters of the filters."""
         return self._params
+
+    def allocate(self, n: int) -> IntArray:
+        """Reserve ``n`` free slots (lowest first), with the bank's parameters."""
+        idx = super().allocate(n)
+        if self._per_slot:
+            self._reset_params(idx)
+        return idx
 
     def release(self, idx: npt.ArrayLike) -> None:
         """Free slots for reuse."""
@@ -435,6 +461,38 @@ class BatchedIMM(SlotBank):
         self._P[:, :, sel] = 0.0
         self._mu[:, sel] = 0.0
         self._cbar[:, sel] = 0.0
+        if self._per_slot:
+            self._reset_params(sel)
+
+    def assign(self, idx: npt.ArrayLike, params: IMMParams) -> None:
+        """Run the slots ``idx`` with ``params`` (the bank's models, other noises, transition
+        and prior) from their next ``initiate`` on."""
+        if params.models != self._params.models:
+            raise ValueError(
+                f"assigned parameters must have the bank's models {self._params.models}, "
+                f"got {params.models}"
+            )
+        sel = self._selector(idx)
+        if not self._per_slot:
+            self._start_per_slot()
+        self._slot_q[:, sel] = _variances(params)[:, None]
+        self._slot_M[:, :, sel] = np.asarray(params.transition, dtype=float)[:, :, None]
+        self._slot_mu0[:, sel] = np.asarray(params.mu0, dtype=float)[:, None]
+
+    def _start_per_slot(self) -> None:
+        """Per-slot parameter storage, every slot with the bank's parameters."""
+        self._per_slot = True
+        self._banked = (*type(self)._banked, "_slot_q", "_slot_M", "_slot_mu0")
+        m, cap = self._m, self.capacity
+        self._slot_q = np.zeros((3, cap))
+        self._slot_M = np.zeros((m, m, cap))
+        self._slot_mu0 = np.zeros((m, cap))
+        self._reset_params(slice(0, cap))
+
+    def _reset_params(self, sel: Selector | IntArray) -> None:
+        self._slot_q[:, sel] = self._q[:, None]
+        self._slot_M[:, :, sel] = self._M[:, :, None]
+        self._slot_mu0[:, sel] = self._mu0[:, None]
 
     def _selector(self, idx: npt.ArrayLike) -> Selector:
         """A slice for a contiguous ascending range of slots, else the index array."""
@@ -478,8 +536,13 @@ class BatchedIMM(SlotBank):
             raise ValueError(f"x0 must be ({k}, 5) and P0 ({k}, 5, 5)")
         self._x[:, :, sel] = x0.T[None]
         self._P[:, :, sel] = pack_covariance(P0)[None]
-        self._mu[:, sel] = self._mu0[:, None]
-        self._cbar[:, sel] = self._cbar0[:, None]
+        if self._per_slot:
+            mu0 = self._take(self._slot_mu0, sel)
+            self._mu[:, sel] = mu0
+            self._cbar[:, sel] = np.einsum("ijk,ik->jk", self._take(self._slot_M, sel), mu0)
+        else:
+            self._mu[:, sel] = self._mu0[:, None]
+            self._cbar[:, sel] = self._cbar0[:, None]
 
     def predict(self, idx: npt.ArrayLike, dt: npt.ArrayLike) -> None:
         """IMM mixing, then each model's prediction over its slot's own step ``dt (k,)``."""
@@ -495,27 +558,34 @@ class BatchedIMM(SlotBank):
         view = isinstance(sel, slice)
         x = self._take(self._x, sel)
         P = self._take(self._P, sel)
+        q: FloatArray | list[float] = self._q.tolist()
+        M = self._M
+        if self._per_slot:
+            q = self._take(self._slot_q, sel)
+            M = self._take(self._slot_M, sel)
         if self._m > 1:
             mu = self._take(self._mu, sel)
-            cbar = self._M.T @ mu
+            cbar = np.einsum("ijk,ik->jk", M, mu) if M.ndim == 3 else M.T @ mu
             self._cbar[:, sel] = cbar
-            self._mix(x, P, mu, cbar)
-        prm = self._params
+            self._mix(x, P, mu, cbar, M)
+        q_cv, q_ct, q_w = q[0], q[1], q[2]
         for j, (kind, rate) in enumerate(self._kinds):
             if kind == "cv":
-                _predict_cv(x[j], P[j], T, prm.sigma_cv_mps2**2)
+                _predict_cv(x[j], P[j], T, q_cv)
             elif rate is None:
-                _predict_ct(x[j], P[j], T, prm.sigma_ct_mps2**2, prm.sigma_omega_radps2**2)
+                _predict_ct(x[j], P[j], T, q_ct, q_w)
             else:  # the turn rate held: set, certain, and never moved by an update
                 _hold_rate(x[j], P[j], T, rate)
-                _predict_ct(x[j], P[j], T, prm.sigma_ct_mps2**2, 0.0)
+                _predict_ct(x[j], P[j], T, q_ct, 0.0)
         if not view:
             self._x[:, :, sel] = x
             self._P[:, :, sel] = P
 
-    def _mix(self, x: FloatArray, P: FloatArray, mu: FloatArray, cbar: FloatArray) -> None:
-        """Replace each model's state by its mixed initial condition, in place."""
-        M = self._M
+    def _mix(
+        self, x: FloatArray, P: FloatArray, mu: FloatArray, cbar: FloatArray, M: FloatArray
+    ) -> None:
+        """Replace each model's state by its mixed initial condition, in place (``M`` is
+        ``(m, m)``, or ``(m, m, k)`` per slot)."""
         if self._m == 2:
             # weight of the other model in each model's mixed state
             w10 = np.divide(M[1, 0] * mu[1], cbar[0], out=np.zeros_like(cbar[0]), where=cbar[0] > 0)
@@ -538,7 +608,8 @@ class BatchedIMM(SlotBank):
             return
         m = self._m
         with np.errstate(divide="ignore", invalid="ignore"):
-            omega = M[:, :, None] * mu[:, None, :] / cbar[None, :, :]
+            Mk = M if M.ndim == 3 else M[:, :, None]
+            omega = Mk * mu[:, None, :] / cbar[None, :, :]
         bad = ~np.isfinite(omega)
         if bad.any():
             omega = np.where(bad, np.eye(m)[:, :, None], omega)
@@ -641,16 +712,20 @@ class BatchedIMM(SlotBank):
     def export_state(self) -> PartState:
         """The used slots and their states and mode probabilities, for a snapshot."""
         slots = np.flatnonzero(self._slots.used)
-        return PartState(
-            meta={"capacity": self.capacity},
-            arrays={
-                "slots": slots,
-                "x": self._x[..., slots],
-                "P": self._P[..., slots],
-                "mu": self._mu[:, slots],
-                "cbar": self._cbar[:, slots],
-            },
-        )
+        arrays = {
+            "slots": slots,
+            "x": self._x[..., slots],
+            "P": self._P[..., slots],
+            "mu": self._mu[:, slots],
+            "cbar": self._cbar[:, slots],
+        }
+        if self._per_slot:
+            arrays |= {
+                "slot_q": self._slot_q[:, slots],
+                "slot_M": self._slot_M[..., slots],
+                "slot_mu0": self._slot_mu0[:, slots],
+            }
+        return PartState(meta={"capacity": self.capacity}, arrays=arrays)
 
     def import_state(self, state: PartState) -> None:
         """Replace every slot by those of ``export_state`` (the storage resized to match)."""
@@ -665,6 +740,18 @@ class BatchedIMM(SlotBank):
         mu[:, slots] = state.arrays["mu"]
         cbar[:, slots] = state.arrays["cbar"]
         self._slots, self._x, self._P, self._mu, self._cbar = pool, x, P, mu, cbar
+        self._per_slot = False
+        self._banked = type(self)._banked
+        if "slot_q" in state.arrays:
+            self._start_per_slot()
+            self._slot_q[:, slots] = state.arrays["slot_q"]
+            self._slot_M[..., slots] = state.arrays["slot_M"]
+            self._slot_mu0[:, slots] = state.arrays["slot_mu0"]
+
+
+def _variances(params: IMMParams) -> FloatArray:
+    """The process noise variances ``[CV acceleration, CT acceleration, turn rate]``."""
+    return np.array([params.sigma_cv_mps2, params.sigma_ct_mps2, params.sigma_omega_radps2]) ** 2
 
 
 def _mode_probabilities(cbar: FloatArray, logl: FloatArray) -> FloatArray:
