@@ -96,8 +96,8 @@ check: lint
 
 # everything on Python 3.11 (what CI runs)
 test: lint setup
-	$(VENV)/bin/$(PYTEST) $(UNIT)
-	$(VENV)/bin/$(PYTEST) -m integration
+	$(VENV)/bin/$(PYTEST) $(UNIT) --durations=10
+	$(VENV)/bin/$(PYTEST) -m integration --durations=15
 
 # and the unit tests on the other versions the machine has: about 6 minutes more here,
 # which would take CI past its 15 until the suite is cheaper
