@@ -24,6 +24,7 @@ import itertools
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from dataclasses import field as dataclass_field
 from pathlib import Path
 from typing import Any
 
@@ -335,6 +336,11 @@ class FieldData:
     p0_true: FloatArray
     seeds: list[int]
     speed_kmh: float
+    # the reports built for a site's sensors and a range of runs, built once: a grid search
+    # tracks the same drives with every configuration
+    _built: dict[tuple[object, ...], list[list[RssiReport]]] = dataclass_field(
+        default_factory=dict, repr=False, compare=False
+    )
 
     def reports(
         self,
@@ -346,8 +352,16 @@ class FieldData:
         t0_ms: int = 0,
     ) -> list[list[RssiReport]]:
         """Per step, the reports of runs ``first:stop`` (run ``r`` is vehicle ``{prefix}-r``)."""
-        ids = [s.id for s in site.sensors]
+        ids = tuple(s.id for s in site.sensors)
         stop = len(self.seeds) if stop is None else stop
+        key = (ids, first, stop, prefix, t0_ms)
+        if key not in self._built:
+            self._built[key] = self._build(ids, first, stop, prefix, t0_ms)
+        return self._built[key]
+
+    def _build(
+        self, ids: Sequence[str], first: int, stop: int, prefix: str, t0_ms: int
+    ) -> list[list[RssiReport]]:
         steps: list[list[RssiReport]] = []
         for k, t in enumerate(self.t_ms):
             step = []
