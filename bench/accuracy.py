@@ -377,7 +377,7 @@ class FieldData:
                         ts_ms=START_MS + t0_ms + int(t),
                         readings=tuple(
                             RssiReading.model_construct(sensor=ids[j], rssi_dbm=float(row[j]))
-                            for j in heard
+                            for j in heard.tolist()
                         ),
                     )
                 )
