@@ -196,6 +196,7 @@ async def test_operations(tmp_path: Path) -> None:
         ready = await c.get("/readyz")
         assert ready.status_code == 200 and ready.json()["parking"] and ready.json()["gateway"]
         await c.get("/api/v1/zones", headers=s.operator)
+        await s.parking.writer.flush()  # what parking wrote at start is committed
         text = (await c.get("/metrics")).text
         zones = 'route="/api/v1/zones",status="200"'
         assert f'parkwise_api_request_seconds_count{{method="GET",{zones}}} 1.0' in text
