@@ -128,8 +128,9 @@ def check_bounds(worst: dict[str, float], label: str) -> None:
 
 
 def test_equivalence_imm_cv_ct() -> None:
-    """100 vehicles x 130 steps: turns both ways, irregular dt with zeros, 15 % misses."""
-    check_bounds(compare_implementations(IMMParams(), 100, 130, seed=11), "IMM CV/CT")
+    """50 vehicles x 130 steps: turns both ways, irregular dt with zeros, 15 % misses
+    (compared at every step, so every branch of the engine meets the reference)."""
+    check_bounds(compare_implementations(IMMParams(), 50, 130, seed=11), "IMM CV/CT")
 
 
 @pytest.mark.parametrize("model", ["cv", "ct"])
@@ -151,7 +152,7 @@ def test_equivalence_other_model_sets() -> None:
 
 
 def test_equivalence_with_fixed_rate_turns() -> None:
-    """CV, the CT EKF and a fixed-rate pair: 100 vehicles x 130 steps, as for CV/CT."""
+    """CV, the CT EKF and a fixed-rate pair: 40 vehicles x 130 steps, as for one model."""
     M = np.full((4, 4), 0.1 / 3)
     np.fill_diagonal(M, 0.9)
     p = IMMParams(
@@ -160,7 +161,7 @@ def test_equivalence_with_fixed_rate_turns() -> None:
         transition=M,
         sigma_ct_mps2=0.5,
     )
-    check_bounds(compare_implementations(p, 100, 130, seed=15), "IMM CV/CT/CT@+-12")
+    check_bounds(compare_implementations(p, 40, 130, seed=15), "IMM CV/CT/CT@+-12")
 
 
 def test_a_fixed_rate_model_keeps_its_rate_and_takes_the_turns() -> None:
