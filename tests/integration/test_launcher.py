@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -96,24 +97,35 @@ def test_a_router_that_dies_is_started_again_and_the_services_reconnect(tmp_path
     seen: dict[str, object] = {}
 
     def fault() -> None:  # the launcher watches from the main thread (it takes SIGTERM)
-        time.sleep(4)  # the gateway connected
-        first.kill()
-        deadline = time.monotonic() + 15
-        while platform.procs["router"] is first or not _listening(endpoint):
-            if time.monotonic() > deadline:
-                return
-            time.sleep(0.1)
-        seen["restarted"] = True
-        seen["gateway_back"] = _gateway_alive(endpoint)
-        seen["gateway_running"] = platform.procs["gateway"].poll() is None
+        watching = time.monotonic() + 30
+        while signal.getsignal(signal.SIGTERM) is signal.SIG_DFL and time.monotonic() < watching:
+            time.sleep(0.05)  # the launcher's SIGTERM handler is in place
+        try:
+            seen["gateway_up"] = _gateway_alive(endpoint, timeout_s=30.0)
+            first.kill()
+            deadline = time.monotonic() + 15
+            while platform.procs["router"] is first or not _listening(endpoint):
+                if time.monotonic() > deadline:
+                    return
+                time.sleep(0.1)
+            seen["restarted"] = True
+            seen["gateway_back"] = _gateway_alive(endpoint)
+            seen["gateway_running"] = platform.procs["gateway"].poll() is None
+        finally:  # seen or not, the launcher is told to stop as an operator would
+            os.kill(os.getpid(), signal.SIGTERM)
 
     helper = threading.Thread(target=fault)
     helper.start()
-    status = platform.watch(for_seconds=20)
+    status = platform.watch(for_seconds=60)
     helper.join(30)
     console.file.close()
     text = (tmp_path / "out.txt").read_text()
-    assert seen == {"restarted": True, "gateway_back": True, "gateway_running": True}, text[-3000:]
+    assert seen == {
+        "gateway_up": True,
+        "restarted": True,
+        "gateway_back": True,
+        "gateway_running": True,
+    }, text[-3000:]
     assert status == 0 and "router exited with status" in text and "starting it again" in text
     assert all(p.poll() is not None for p in platform.procs.values())
 
