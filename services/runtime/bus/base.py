@@ -58,13 +58,15 @@ import asyncio
 import collections
 import logging
 import time
+from abc import ABC, abstractmethod
 from collections.abc import Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
 from types import TracebackType
-from typing import Generic, NamedTuple, Protocol, Self, TypeVar
+from typing import Any, Generic, NamedTuple, Protocol, Self, TypeVar
 
 __all__ = [
+    "BaseBus",
     "Bus",
     "BusClosed",
     "BusConfigError",
@@ -93,6 +95,7 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 T = TypeVar("T")
+D = TypeVar("D", "Token", "Queryable")
 
 
 # --- errors -----------------------------------------------------------------------------
@@ -521,6 +524,165 @@ class Bus(Protocol):
 
 
 # --- shared by implementations --------------------------------------------------------------
+
+
+class BaseBus(ABC):
+    """The part of the contract every implementation shares, written once: the checks (the bus
+    is open, keys and key expressions are well formed), the defaults, the ``QueryTimeout``
+    rule, the subscriptions, declarations and answering tasks the bus closes with itself, and
+    ``async with``. An implementation adds ``publish`` and the transport behind each
+    ``_`` method, which is called with checked arguments."""
+
+    def __init__(self, *, queue_size: int, query_timeout_s: float) -> None:
+        self.queue_size = queue_size
+        self.query_timeout_s = query_timeout_s
+        self._closed = False
+        self._subs: set[Subscription[Any]] = set()
+        self._declarations: set[Token | Queryable] = set()
+        self._tasks: set[asyncio.Task[Any]] = set()
+
+    @property
+    def closed(self) -> bool:
+        """Whether the bus is closed."""
+        return self._closed
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise BusClosed("the bus is closed")
+
+    def subscribe(
+        self, key_expr: str, *, queue_size: int | None = None, local: bool = True
+    ) -> Subscription[Sample]:
+        """Receive every publication matching ``key_expr`` into a bounded queue."""
+        self._check_open()
+        check_key_expr(key_expr)
+        size = self.queue_size if queue_size is None else queue_size
+        return self._subscribe(key_expr, size, local)
+
+    async def query(
+        self, selector: str, payload: bytes | None = None, *, timeout_s: float | None = None
+    ) -> list[Reply]:
+        """Ask every matching queryable; see the module docstring for the outcomes."""
+        self._check_open()
+        key_expr, params = parse_selector(selector)
+        check_key_expr(key_expr)
+        timeout = self.query_timeout_s if timeout_s is None else timeout_s
+        query = Query(key_expr, params, None if payload is None else bytes(payload))
+        replies, timed_out = await self._query(selector, query, timeout)
+        if timed_out and not replies:
+            raise QueryTimeout(f"no reply to {selector!r} within {timeout} s")
+        return replies
+
+    def declare_queryable(self, key_expr: str, handler: QueryHandler) -> Queryable:
+        """Answer queries matching ``key_expr`` with ``handler``."""
+        self._check_open()
+        check_key_expr(key_expr)
+        return self._declare_queryable(key_expr, handler)
+
+    def declare_token(self, key: str) -> Token:
+        """Declare a liveliness token on the concrete ``key``."""
+        self._check_open()
+        check_key(key)
+        return self._declare_token(key)
+
+    def watch_liveliness(
+        self, key_expr: str, *, history: bool = True, queue_size: int | None = None
+    ) -> Subscription[LivelinessEvent]:
+        """Follow tokens matching ``key_expr`` (existing ones first when ``history``)."""
+        self._check_open()
+        check_key_expr(key_expr)
+        return self._watch_liveliness(key_expr, history, queue_size)
+
+    async def wait_for_subscribers(self, key: str, *, timeout_s: float) -> bool:
+        """Wait until some subscriber matches ``key``; False on timeout."""
+        self._check_open()
+        check_key(key)
+        return await self._wait_for_subscribers(key, timeout_s)
+
+    async def wait_for_queryables(self, key_expr: str, *, timeout_s: float) -> bool:
+        """Wait until some queryable matches ``key_expr``; False on timeout."""
+        self._check_open()
+        check_key_expr(key_expr)
+        return await self._wait_for_queryables(key_expr, timeout_s)
+
+    async def close(self) -> None:
+        """Close every subscription, queryable and token and cancel the answering tasks."""
+        if self._closed:
+            return
+        self._closed = True
+        for subscription in list(self._subs):
+            subscription.close()
+        for declaration in list(self._declarations):
+            declaration.close()
+        for task in list(self._tasks):
+            task.cancel()
+
+    async def __aenter__(self) -> Self:
+        return self
+
+    async def __aexit__(self, *exc_info: object) -> None:
+        await self.close()
+
+    # --- for the implementations ----------------------------------------------------------
+
+    def _subscription(
+        self, key_expr: str, maxsize: int | None, withdraw: Callable[[], None]
+    ) -> Subscription[T]:
+        """A subscription kept until it or the bus is closed; closing it calls ``withdraw``."""
+
+        def on_close() -> None:
+            self._subs.discard(subscription)
+            withdraw()
+
+        subscription: Subscription[T] = Subscription(key_expr, maxsize, on_close)
+        self._subs.add(subscription)
+        return subscription
+
+    def _declaration(self, kind: type[D], key_expr: str, withdraw: Callable[[], None]) -> D:
+        """A token or queryable kept until it or the bus is closed; closing it calls
+        ``withdraw``."""
+        declaration: D
+
+        def on_close() -> None:
+            self._declarations.discard(declaration)
+            withdraw()
+
+        declaration = kind(key_expr, on_close)
+        self._declarations.add(declaration)
+        return declaration
+
+    @abstractmethod
+    def _subscribe(self, key_expr: str, maxsize: int, local: bool) -> Subscription[Sample]:
+        """The subscription of ``subscribe`` (``local``: this bus's publications too)."""
+
+    @abstractmethod
+    async def _query(
+        self, selector: str, query: Query, timeout_s: float
+    ) -> tuple[list[Reply], bool]:
+        """The replies to ``query``, and whether ``timeout_s`` passed before every matching
+        queryable had answered."""
+
+    @abstractmethod
+    def _declare_queryable(self, key_expr: str, handler: QueryHandler) -> Queryable:
+        """The queryable of ``declare_queryable``."""
+
+    @abstractmethod
+    def _declare_token(self, key: str) -> Token:
+        """The token of ``declare_token``."""
+
+    @abstractmethod
+    def _watch_liveliness(
+        self, key_expr: str, history: bool, maxsize: int | None
+    ) -> Subscription[LivelinessEvent]:
+        """The subscription of ``watch_liveliness``."""
+
+    @abstractmethod
+    async def _wait_for_subscribers(self, key: str, timeout_s: float) -> bool:
+        """Whether a subscriber matching ``key`` became known within ``timeout_s``."""
+
+    @abstractmethod
+    async def _wait_for_queryables(self, key_expr: str, timeout_s: float) -> bool:
+        """Whether a queryable matching ``key_expr`` became known within ``timeout_s``."""
 
 
 async def answer(handler: QueryHandler, query: Query) -> list[Reply]:

@@ -24,25 +24,21 @@ import asyncio
 import itertools
 from collections import Counter
 from dataclasses import dataclass
-from types import TracebackType
-from typing import Self
+from typing import Generic, TypeVar
 
 from .base import (
-    BusClosed,
+    BaseBus,
     LivelinessEvent,
     Query,
     Queryable,
     QueryHandler,
-    QueryTimeout,
     Reply,
     Sample,
     Subscription,
     Token,
     answer,
     check_key,
-    check_key_expr,
     intersects,
-    parse_selector,
     poll_until,
 )
 
@@ -51,12 +47,17 @@ __all__ = ["MemoryBus", "MemoryNetwork"]
 DEFAULT_QUEUE_SIZE = 1024
 DEFAULT_QUERY_TIMEOUT_S = 3.0
 
+T = TypeVar("T")
+
 
 @dataclass(eq=False, slots=True)
-class _Sub:
+class _Sub(Generic[T]):
+    """A subscription as the network lists it: publications (``T`` a ``Sample``) reach it
+    from its own bus only if ``local``; liveliness watches are always local."""
+
     owner: MemoryBus
-    subscription: Subscription[Sample]
-    local: bool
+    subscription: Subscription[T]
+    local: bool = True
 
 
 @dataclass(eq=False, slots=True)
@@ -66,19 +67,13 @@ class _Queryable:
     handler: QueryHandler
 
 
-@dataclass(eq=False, slots=True)
-class _Watch:
-    owner: MemoryBus
-    subscription: Subscription[LivelinessEvent]
-
-
 class MemoryNetwork:
     """What connects ``MemoryBus`` sessions: subscriptions, queryables and tokens."""
 
     def __init__(self) -> None:
-        self._subs: list[_Sub] = []
+        self._subs: list[_Sub[Sample]] = []
         self._queryables: list[_Queryable] = []
-        self._watches: list[_Watch] = []
+        self._watches: list[_Sub[LivelinessEvent]] = []
         self._tokens: Counter[str] = Counter()
 
     def bus(
@@ -115,7 +110,7 @@ class MemoryNetwork:
                 watch.subscription.deliver(LivelinessEvent(key, alive))
 
 
-class MemoryBus:
+class MemoryBus(BaseBus):
     """One in-memory session; see the module docstring."""
 
     def __init__(
@@ -125,22 +120,8 @@ class MemoryBus:
         queue_size: int = DEFAULT_QUEUE_SIZE,
         query_timeout_s: float = DEFAULT_QUERY_TIMEOUT_S,
     ) -> None:
+        super().__init__(queue_size=queue_size, query_timeout_s=query_timeout_s)
         self.network = network if network is not None else MemoryNetwork()
-        self.queue_size = queue_size
-        self.query_timeout_s = query_timeout_s
-        self._closed = False
-        self._subs: set[Subscription[Sample] | Subscription[LivelinessEvent]] = set()
-        self._declarations: set[Token | Queryable] = set()
-        self._tasks: set[asyncio.Task[list[Reply]]] = set()
-
-    @property
-    def closed(self) -> bool:
-        """Whether the bus is closed."""
-        return self._closed
-
-    def _check_open(self) -> None:
-        if self._closed:
-            raise BusClosed("the bus is closed")
 
     async def publish(self, key: str, payload: bytes, *, reliable: bool = True) -> None:
         """Deliver ``payload`` to every matching subscription now."""
@@ -148,42 +129,33 @@ class MemoryBus:
         check_key(key)
         self.network._publish(self, key, bytes(payload))
 
-    def subscribe(
-        self, key_expr: str, *, queue_size: int | None = None, local: bool = True
-    ) -> Subscription[Sample]:
-        """Receive every publication matching ``key_expr``."""
-        self._check_open()
-        check_key_expr(key_expr)
-        entry: _Sub
-
-        def on_close() -> None:
-            self.network._subs.remove(entry)
-            self._subs.discard(subscription)
-
-        size = self.queue_size if queue_size is None else queue_size
-        subscription: Subscription[Sample] = Subscription(key_expr, size, on_close)
+    def _listed(
+        self, entries: list[_Sub[T]], key_expr: str, maxsize: int | None, *, local: bool = True
+    ) -> Subscription[T]:
+        """A subscription of this bus, in the network's ``entries`` until it is closed."""
+        entry: _Sub[T]
+        subscription: Subscription[T] = self._subscription(
+            key_expr, maxsize, lambda: entries.remove(entry)
+        )
         entry = _Sub(self, subscription, local)
-        self.network._subs.append(entry)
-        self._subs.add(subscription)
+        entries.append(entry)
         return subscription
 
-    async def query(
-        self, selector: str, payload: bytes | None = None, *, timeout_s: float | None = None
-    ) -> list[Reply]:
-        """Run every matching queryable's handler; see ``base`` for the outcomes."""
-        self._check_open()
-        key_expr, params = parse_selector(selector)
-        check_key_expr(key_expr)
-        timeout = self.query_timeout_s if timeout_s is None else timeout_s
-        query = Query(key_expr, params, None if payload is None else bytes(payload))
-        matching = [q for q in self.network._queryables if intersects(q.key_expr, key_expr)]
+    def _subscribe(self, key_expr: str, maxsize: int, local: bool) -> Subscription[Sample]:
+        return self._listed(self.network._subs, key_expr, maxsize, local=local)
+
+    async def _query(
+        self, selector: str, query: Query, timeout_s: float
+    ) -> tuple[list[Reply], bool]:
+        """Run every matching queryable's handler concurrently; cancel the late ones."""
+        matching = [q for q in self.network._queryables if intersects(q.key_expr, query.key)]
         if not matching:
-            return []
+            return [], False
         tasks = [asyncio.ensure_future(answer(q.handler, query)) for q in matching]
         for task in tasks:
             task.add_done_callback(self._tasks.discard)
         self._tasks.update(tasks)
-        _, pending = await asyncio.wait(tasks, timeout=timeout)
+        _, pending = await asyncio.wait(tasks, timeout=timeout_s)
         for task in pending:
             task.cancel()
         replies = list(
@@ -191,65 +163,35 @@ class MemoryBus:
                 t.result() for t in tasks if t not in pending and not t.cancelled()
             )
         )
-        if pending and not replies:
-            raise QueryTimeout(f"no reply to {selector!r} within {timeout} s")
-        return replies
+        return replies, bool(pending)
 
-    def declare_queryable(self, key_expr: str, handler: QueryHandler) -> Queryable:
-        """Answer queries matching ``key_expr`` with ``handler``."""
-        self._check_open()
-        check_key_expr(key_expr)
+    def _declare_queryable(self, key_expr: str, handler: QueryHandler) -> Queryable:
         entry = _Queryable(self, key_expr, handler)
-
-        def on_close() -> None:
-            self.network._queryables.remove(entry)
-            self._declarations.discard(queryable)
-
-        queryable = Queryable(key_expr, on_close)
+        queryable = self._declaration(
+            Queryable, key_expr, lambda: self.network._queryables.remove(entry)
+        )
         self.network._queryables.append(entry)
-        self._declarations.add(queryable)
         return queryable
 
-    def declare_token(self, key: str) -> Token:
-        """Declare a liveliness token on ``key``."""
-        self._check_open()
-        check_key(key)
-
-        def on_close() -> None:
-            self._declarations.discard(token)
-            self.network._token_down(key)
-
-        token = Token(key, on_close)
-        self._declarations.add(token)
+    def _declare_token(self, key: str) -> Token:
+        token = self._declaration(Token, key, lambda: self.network._token_down(key))
         self.network._token_up(key)
         return token
 
-    def watch_liveliness(
-        self, key_expr: str, *, history: bool = True, queue_size: int | None = None
+    def _watch_liveliness(
+        self, key_expr: str, history: bool, maxsize: int | None
     ) -> Subscription[LivelinessEvent]:
-        """Follow tokens matching ``key_expr`` (existing ones first when ``history``)."""
-        self._check_open()
-        check_key_expr(key_expr)
-        entry: _Watch
-
-        def on_close() -> None:
-            self.network._watches.remove(entry)
-            self._subs.discard(subscription)
-
-        subscription: Subscription[LivelinessEvent] = Subscription(key_expr, queue_size, on_close)
-        entry = _Watch(self, subscription)
+        subscription: Subscription[LivelinessEvent] = self._listed(
+            self.network._watches, key_expr, maxsize
+        )
         if history:
             for key in list(self.network._tokens):
                 if intersects(key_expr, key):
                     subscription.deliver(LivelinessEvent(key, True))
-        self.network._watches.append(entry)
-        self._subs.add(subscription)
         return subscription
 
-    async def wait_for_subscribers(self, key: str, *, timeout_s: float) -> bool:
-        """Wait until a subscription (of any bus on the network) matches ``key``."""
-        self._check_open()
-        check_key(key)
+    async def _wait_for_subscribers(self, key: str, timeout_s: float) -> bool:
+        """Any subscription of any bus on the network that ``key`` would reach."""
         return await poll_until(
             lambda: any(
                 (s.local or s.owner is not self) and intersects(s.subscription.key_expr, key)
@@ -258,34 +200,9 @@ class MemoryBus:
             timeout_s,
         )
 
-    async def wait_for_queryables(self, key_expr: str, *, timeout_s: float) -> bool:
-        """Wait until a queryable (of any bus on the network) matches ``key_expr``."""
-        self._check_open()
-        check_key_expr(key_expr)
+    async def _wait_for_queryables(self, key_expr: str, timeout_s: float) -> bool:
+        """Any queryable of any bus on the network."""
         return await poll_until(
             lambda: any(intersects(q.key_expr, key_expr) for q in self.network._queryables),
             timeout_s,
         )
-
-    async def close(self) -> None:
-        """Close every subscription, queryable and token, then the bus."""
-        if self._closed:
-            return
-        self._closed = True
-        for subscription in list(self._subs):
-            subscription.close()
-        for declaration in list(self._declarations):
-            declaration.close()
-        for task in list(self._tasks):
-            task.cancel()
-
-    async def __aenter__(self) -> Self:
-        return self
-
-    async def __aexit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        await self.close()

@@ -59,27 +59,24 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from types import TracebackType
-from typing import Any, Self
+from typing import Any, TypeVar
 
 import zenoh
 
 from .base import (
-    BusClosed,
+    BaseBus,
     BusConnectError,
     BusError,
     LivelinessEvent,
     Query,
     Queryable,
     QueryHandler,
-    QueryTimeout,
     Reply,
     Sample,
     Subscription,
     Token,
     answer,
     check_key,
-    check_key_expr,
     parse_selector,
     poll_until,
 )
@@ -88,6 +85,8 @@ from .settings import BusSettings
 __all__ = ["ZenohBus"]
 
 logger = logging.getLogger(__name__)
+
+T = TypeVar("T")
 
 _TIMEOUT_MARKER = b"Timeout"
 _open_sessions: set[Any] = set()
@@ -171,7 +170,7 @@ def _congestion(reliable: bool) -> Any:
     return zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP
 
 
-class ZenohBus:
+class ZenohBus(BaseBus):
     """The ``Bus`` over one Zenoh session; see the module docstring."""
 
     def __init__(
@@ -184,21 +183,16 @@ class ZenohBus:
         max_publishers: int = 8192,
         publisher_idle_s: float = 60.0,
     ) -> None:
+        super().__init__(queue_size=queue_size, query_timeout_s=query_timeout_s)
         self._session = session
         self._loop = loop
         _track_session(session)
-        self.queue_size = queue_size
-        self.query_timeout_s = query_timeout_s
         self._max_publishers = max_publishers
         self._publisher_idle_s = publisher_idle_s
         # (key, reliable) -> (publisher, last use, monotonic s), least recently used first
         self._publishers: collections.OrderedDict[tuple[str, bool], tuple[Any, float]] = (
             collections.OrderedDict()
         )
-        self._subs: set[Subscription[Sample] | Subscription[LivelinessEvent]] = set()
-        self._declarations: set[Token | Queryable] = set()
-        self._tasks: set[asyncio.Task[None]] = set()
-        self._closed = False
 
     @classmethod
     async def open(cls, settings: BusSettings) -> ZenohBus:
@@ -224,18 +218,9 @@ class ZenohBus:
         )
 
     @property
-    def closed(self) -> bool:
-        """Whether the bus is closed."""
-        return self._closed
-
-    @property
     def session(self) -> Any:
         """The underlying ``zenoh.Session`` (for diagnostics; prefer the bus API)."""
         return self._session
-
-    def _check_open(self) -> None:
-        if self._closed:
-            raise BusClosed("the bus is closed")
 
     def _handoff(self, fn: Callable[..., None], *args: Any) -> None:
         """From a Zenoh thread: schedule ``fn(*args)`` on the loop, and nothing else."""
@@ -283,45 +268,57 @@ class ZenohBus:
 
     # --- subscribe --------------------------------------------------------------------
 
-    def subscribe(
-        self, key_expr: str, *, queue_size: int | None = None, local: bool = True
-    ) -> Subscription[Sample]:
-        """Receive every publication matching ``key_expr`` into a bounded queue."""
-        self._check_open()
-        check_key_expr(key_expr)
-        size = self.queue_size if queue_size is None else queue_size
+    def _subscribe(self, key_expr: str, maxsize: int, local: bool) -> Subscription[Sample]:
+        origin = None if local else zenoh.Locality.REMOTE
+
+        def declare(subscription: Subscription[Sample]) -> Any:
+            deliver = subscription.deliver
+            put_kind = zenoh.SampleKind.PUT
+            # samples wait here for the loop; one hand-off per burst, not one per sample
+            inbox: collections.deque[Sample] = collections.deque()
+            scheduled = [False]
+
+            def drain() -> None:  # the loop's thread
+                scheduled[0] = False  # before emptying: a sample added meanwhile is taken or
+                while inbox:  # schedules a drain of its own
+                    deliver(inbox.popleft())
+
+            def on_sample(sample: Any) -> None:  # Zenoh thread
+                if sample.kind == put_kind:
+                    inbox.append(Sample(str(sample.key_expr), sample.payload.to_bytes()))
+                    if not scheduled[0]:
+                        scheduled[0] = True
+                        self._handoff(drain)
+
+            return self._session.declare_subscriber(key_expr, on_sample, allowed_origin=origin)
+
+        return self._declared_subscription(
+            key_expr, maxsize, declare, what="subscriber", failure="cannot subscribe to"
+        )
+
+    def _declared_subscription(
+        self,
+        key_expr: str,
+        maxsize: int | None,
+        declare: Callable[[Subscription[T]], Any],
+        *,
+        what: str,
+        failure: str,
+    ) -> Subscription[T]:
+        """A subscription fed by the Zenoh subscriber ``declare(subscription)`` returns,
+        undeclared when it closes (``what`` it is, and ``failure`` the error's words)."""
         zsub: Any = None
 
-        def on_close() -> None:
-            self._subs.discard(subscription)
+        def withdraw() -> None:
             if zsub is not None:
-                self._undeclare(zsub, "subscriber")
+                self._undeclare(zsub, what)
 
-        subscription: Subscription[Sample] = Subscription(key_expr, size, on_close)
-        deliver = subscription.deliver
-        put_kind = zenoh.SampleKind.PUT
-        # samples wait here for the loop; one hand-off per burst, not one per sample
-        inbox: collections.deque[Sample] = collections.deque()
-        scheduled = [False]
-
-        def drain() -> None:  # the loop's thread
-            scheduled[0] = False  # before emptying: a sample added meanwhile is taken or
-            while inbox:  # schedules a drain of its own
-                deliver(inbox.popleft())
-
-        def on_sample(sample: Any) -> None:  # Zenoh thread
-            if sample.kind == put_kind:
-                inbox.append(Sample(str(sample.key_expr), sample.payload.to_bytes()))
-                if not scheduled[0]:
-                    scheduled[0] = True
-                    self._handoff(drain)
-
-        origin = None if local else zenoh.Locality.REMOTE
+        subscription: Subscription[T] = self._subscription(key_expr, maxsize, withdraw)
         try:
-            zsub = self._session.declare_subscriber(key_expr, on_sample, allowed_origin=origin)
+            zsub = declare(subscription)
         except zenoh.ZError as exc:
-            raise BusError(f"cannot subscribe to {key_expr!r}: {exc}") from exc
-        self._subs.add(subscription)
+            subscription.close()
+            raise BusError(f"{failure} {key_expr!r}: {exc}") from exc
         return subscription
 
     def _undeclare(self, zobject: Any, what: str) -> None:
@@ -332,14 +329,10 @@ class ZenohBus:
 
     # --- query / queryable ----------------------------------------------------------------
 
-    async def query(
-        self, selector: str, payload: bytes | None = None, *, timeout_s: float | None = None
-    ) -> list[Reply]:
-        """Ask every matching queryable; see ``base`` for the outcomes."""
-        self._check_open()
-        key_expr, _ = parse_selector(selector)
-        check_key_expr(key_expr)
-        timeout = self.query_timeout_s if timeout_s is None else timeout_s
+    async def _query(
+        self, selector: str, query: Query, timeout_s: float
+    ) -> tuple[list[Reply], bool]:
+        """``Session.get`` in a worker thread; Zenoh's timeout markers are left out."""
         cancel: Any = zenoh.CancellationToken()
         session = self._session
 
@@ -348,8 +341,8 @@ class ZenohBus:
             timed_out = False
             for raw in session.get(
                 selector,
-                payload=payload,
-                timeout=timeout,
+                payload=query.payload,
+                timeout=timeout_s,
                 consolidation=zenoh.ConsolidationMode.NONE,
                 cancellation_token=cancel,
             ):
@@ -361,20 +354,15 @@ class ZenohBus:
             return replies, timed_out
 
         try:
-            replies, timed_out = await asyncio.to_thread(blocking_get)
+            return await asyncio.to_thread(blocking_get)
         except asyncio.CancelledError:
             cancel.cancel()
             raise
         except zenoh.ZError as exc:
             raise BusError(f"query {selector!r} failed: {exc}") from exc
-        if timed_out and not replies:
-            raise QueryTimeout(f"no reply to {selector!r} within {timeout} s")
-        return replies
 
-    def declare_queryable(self, key_expr: str, handler: QueryHandler) -> Queryable:
-        """Answer queries matching ``key_expr``: each query runs ``handler`` on the loop."""
-        self._check_open()
-        check_key_expr(key_expr)
+    def _declare_queryable(self, key_expr: str, handler: QueryHandler) -> Queryable:
+        """Each query runs ``handler`` on the loop."""
 
         def on_query(zquery: Any) -> None:  # Zenoh thread
             self._handoff(self._start_answer, handler, zquery)
@@ -383,14 +371,9 @@ class ZenohBus:
             zqueryable = self._session.declare_queryable(key_expr, on_query)
         except zenoh.ZError as exc:
             raise BusError(f"cannot declare a queryable on {key_expr!r}: {exc}") from exc
-
-        def on_close() -> None:
-            self._declarations.discard(queryable)
-            self._undeclare(zqueryable, "queryable")
-
-        queryable = Queryable(key_expr, on_close)
-        self._declarations.add(queryable)
-        return queryable
+        return self._declaration(
+            Queryable, key_expr, lambda: self._undeclare(zqueryable, "queryable")
+        )
 
     def _start_answer(self, handler: QueryHandler, zquery: Any) -> None:
         if self._closed:
@@ -427,64 +410,46 @@ class ZenohBus:
 
     # --- liveliness -----------------------------------------------------------------------
 
-    def declare_token(self, key: str) -> Token:
-        """Declare a liveliness token; it goes away on ``close()`` or with the process."""
-        self._check_open()
-        check_key(key)
+    def _declare_token(self, key: str) -> Token:
+        """A token that goes away on ``close()`` or with the process."""
         try:
             ztoken = self._session.liveliness().declare_token(key)
         except zenoh.ZError as exc:
             raise BusError(f"cannot declare a token on {key!r}: {exc}") from exc
+        return self._declaration(Token, key, lambda: self._undeclare(ztoken, "token"))
 
-        def on_close() -> None:
-            self._declarations.discard(token)
-            self._undeclare(ztoken, "token")
-
-        token = Token(key, on_close)
-        self._declarations.add(token)
-        return token
-
-    def watch_liveliness(
-        self, key_expr: str, *, history: bool = True, queue_size: int | None = None
+    def _watch_liveliness(
+        self, key_expr: str, history: bool, maxsize: int | None
     ) -> Subscription[LivelinessEvent]:
-        """Follow tokens matching ``key_expr`` (existing ones first when ``history``)."""
-        self._check_open()
-        check_key_expr(key_expr)
-        zsub: Any = None
+        def declare(subscription: Subscription[LivelinessEvent]) -> Any:
+            deliver = subscription.deliver
+            put_kind = zenoh.SampleKind.PUT
 
-        def on_close() -> None:
-            self._subs.discard(subscription)
-            if zsub is not None:
-                self._undeclare(zsub, "liveliness subscriber")
+            def on_change(sample: Any) -> None:  # Zenoh thread
+                event = LivelinessEvent(str(sample.key_expr), sample.kind == put_kind)
+                self._handoff(deliver, event)
 
-        subscription: Subscription[LivelinessEvent] = Subscription(key_expr, queue_size, on_close)
-        deliver = subscription.deliver
-        put_kind = zenoh.SampleKind.PUT
-
-        def on_change(sample: Any) -> None:  # Zenoh thread
-            self._handoff(deliver, LivelinessEvent(str(sample.key_expr), sample.kind == put_kind))
-
-        try:
-            zsub = self._session.liveliness().declare_subscriber(
+            return self._session.liveliness().declare_subscriber(
                 key_expr, on_change, history=history
             )
-        except zenoh.ZError as exc:
-            raise BusError(f"cannot watch liveliness of {key_expr!r}: {exc}") from exc
-        self._subs.add(subscription)
-        return subscription
+
+        return self._declared_subscription(
+            key_expr,
+            maxsize,
+            declare,
+            what="liveliness subscriber",
+            failure="cannot watch liveliness of",
+        )
 
     # --- matching ------------------------------------------------------------------------
 
-    async def wait_for_subscribers(self, key: str, *, timeout_s: float) -> bool:
-        """Wait until the router (or a peer) knows a subscriber matching ``key``."""
-        self._check_open()
+    async def _wait_for_subscribers(self, key: str, timeout_s: float) -> bool:
+        """Whether the router (or a peer) came to know a subscriber matching ``key``."""
         publisher = self._publisher(key, True)
         return await poll_until(lambda: bool(publisher.matching_status.matching), timeout_s)
 
-    async def wait_for_queryables(self, key_expr: str, *, timeout_s: float) -> bool:
-        """Wait until a queryable matching ``key_expr`` is known to this session."""
-        self._check_open()
-        check_key_expr(key_expr)
+    async def _wait_for_queryables(self, key_expr: str, timeout_s: float) -> bool:
+        """Whether a queryable matching ``key_expr`` came to be known to this session."""
         try:
             querier = self._session.declare_querier(key_expr)
         except zenoh.ZError as exc:
@@ -498,15 +463,9 @@ class ZenohBus:
 
     async def close(self) -> None:
         """Undeclare everything, finish pending answers, close the session."""
-        if self._closed:
+        if self.closed:
             return
-        self._closed = True
-        for subscription in list(self._subs):
-            subscription.close()
-        for declaration in list(self._declarations):
-            declaration.close()
-        for task in list(self._tasks):
-            task.cancel()
+        await super().close()
         if self._tasks:
             await asyncio.gather(*self._tasks, return_exceptions=True)
         while self._publishers:
@@ -517,14 +476,3 @@ class ZenohBus:
             await asyncio.to_thread(self._session.close)
         except zenoh.ZError as exc:
             raise BusError(f"closing the session failed: {exc}") from exc
-
-    async def __aenter__(self) -> Self:
-        return self
-
-    async def __aexit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        await self.close()
