@@ -15,50 +15,54 @@ import numpy as np
 from services.tracking.localization.base import ChannelParams, FixBatch, Locator, Rssi
 from services.tracking.localization.multilateration import ml_fix, range_multilateration
 from services.tracking.localization.sparse import Readings
-from services.tracking.localization.wapm import WapmWeights, strongest_k, wapm_fix
+from services.tracking.localization.wapm import Fixes, WapmWeights, strongest_k, wapm_fix
 from shared.arrays import FloatArray
 
 __all__ = ["MLLocator", "RangeMultilaterationLocator", "StrongestKLocator", "WAPMLocator"]
 
 
 @dataclass(frozen=True)
-class MLLocator:
+class _AnchorLocator:
+    """One fix per report from the anchors' readings, its covariance scaled by
+    ``var_scale``."""
+
+    anchors: FloatArray
+    var_scale: float
+
+    def locate(self, rssi: Rssi, channel: ChannelParams) -> FixBatch:
+        return FixBatch.unconstrained(self._fix(rssi, channel), self.var_scale)
+
+    def _fix(self, rssi: Rssi, channel: ChannelParams) -> Fixes:
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class MLLocator(_AnchorLocator):
     """Maximum likelihood in the RSSI domain (batched Levenberg-Marquardt)."""
 
-    anchors: FloatArray
-    var_scale: float
-
-    def locate(self, rssi: Rssi, channel: ChannelParams) -> FixBatch:
+    def _fix(self, rssi: Rssi, channel: ChannelParams) -> Fixes:
         ch = channel
-        f = ml_fix(rssi, self.anchors, ch.p0_dbm, ch.gamma, ch.sigma_db, ch.h_m)
-        return FixBatch.unconstrained(f, self.var_scale)
+        return ml_fix(rssi, self.anchors, ch.p0_dbm, ch.gamma, ch.sigma_db, ch.h_m)
 
 
 @dataclass(frozen=True)
-class WAPMLocator:
+class WAPMLocator(_AnchorLocator):
     """The Weighted Average Power Method, with linear-power or the study's dBm weights."""
 
-    anchors: FloatArray
-    var_scale: float
     weights: WapmWeights = "linear"
 
-    def locate(self, rssi: Rssi, channel: ChannelParams) -> FixBatch:
-        f = wapm_fix(rssi, self.anchors, weights=self.weights)
-        return FixBatch.unconstrained(f, self.var_scale)
+    def _fix(self, rssi: Rssi, channel: ChannelParams) -> Fixes:
+        return wapm_fix(rssi, self.anchors, weights=self.weights)
 
 
 @dataclass(frozen=True)
-class RangeMultilaterationLocator:
+class RangeMultilaterationLocator(_AnchorLocator):
     """The reference study's range-domain weighted multilateration."""
 
-    anchors: FloatArray
-    var_scale: float
-
-    def locate(self, rssi: Rssi, channel: ChannelParams) -> FixBatch:
+    def _fix(self, rssi: Rssi, channel: ChannelParams) -> Fixes:
         ch = channel
         dense = rssi.dense() if isinstance(rssi, Readings) else np.asarray(rssi, dtype=float)
-        f = range_multilateration(dense, self.anchors, ch.p0_dbm, ch.gamma, ch.sigma_db, ch.h_m)
-        return FixBatch.unconstrained(f, self.var_scale)
+        return range_multilateration(dense, self.anchors, ch.p0_dbm, ch.gamma, ch.sigma_db, ch.h_m)
 
 
 @dataclass(frozen=True)
