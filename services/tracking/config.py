@@ -117,10 +117,10 @@ def build_locator(config: TrackerConfig, anchors: FloatArray, network: RoadNetwo
         loc = RoadMLLocator(
             loc,
             network,
-            anchors,
             config.road_snap_m,
-            config.candidate_road_m,
-            config.fix_var_scale,
+            anchors=anchors,
+            candidate_m=config.candidate_road_m,
+            var_scale=config.fix_var_scale,
         )
     if config.strongest_k is not None:
         loc = StrongestKLocator(loc, config.strongest_k)

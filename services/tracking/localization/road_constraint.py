@@ -29,35 +29,39 @@ from shared.roads import RoadNetwork
 __all__ = ["RoadMLLocator", "RoadProjectionLocator"]
 
 
-def _projected(
-    fx: FixBatch, network: RoadNetwork, snap_m: float
-) -> tuple[FixBatch, npt.NDArray[np.bool_], FloatArray]:
-    """``fx`` with the road, tangent, along and its variance of the projection, which fixes
-    are near a road, and their projections."""
-    proj = network.project(fx.xy)
-    near = fx.ok & (proj.distance_m <= snap_m)
-    road = fx.road.copy()
-    road[near] = proj.road_idx[near]
-    tangent = np.array(proj.tangent, dtype=float)
-    along = np.array(proj.along_m, dtype=float)
-    var_along = np.einsum("ki,kij,kj->k", proj.tangent, fx.cov, proj.tangent)
-    out = replace(fx, road=road, tangent=tangent, along=along, var_along=var_along)
-    return out, near, np.asarray(proj.xy, dtype=float)
-
-
 @dataclass(frozen=True)
-class RoadProjectionLocator:
-    """Fixes of ``inner`` projected onto the nearest road within ``snap_m``."""
+class _RoadLocator:
+    """A road constraint on the fixes of ``inner``: its roads and how near they must be."""
 
     inner: Locator
     network: RoadNetwork
     snap_m: float
 
-    def locate(self, rssi: Rssi, channel: ChannelParams) -> FixBatch:
+    def _projected(
+        self, rssi: Rssi, channel: ChannelParams
+    ) -> tuple[FixBatch, npt.NDArray[np.bool_], FloatArray]:
+        """The fixes of ``inner`` with the road, tangent, along and its variance of their
+        projection, which of them are near a road, and their projections."""
         fx = self.inner.locate(rssi, channel)
         if len(fx) == 0:
-            return fx
-        out, near, on_road = _projected(fx, self.network, self.snap_m)
+            return fx, np.zeros(0, dtype=bool), np.zeros((0, 2))
+        proj = self.network.project(fx.xy)
+        near = fx.ok & (proj.distance_m <= self.snap_m)
+        road = fx.road.copy()
+        road[near] = proj.road_idx[near]
+        tangent = np.array(proj.tangent, dtype=float)
+        along = np.array(proj.along_m, dtype=float)
+        var_along = np.einsum("ki,kij,kj->k", proj.tangent, fx.cov, proj.tangent)
+        out = replace(fx, road=road, tangent=tangent, along=along, var_along=var_along)
+        return out, near, np.asarray(proj.xy, dtype=float)
+
+
+@dataclass(frozen=True)
+class RoadProjectionLocator(_RoadLocator):
+    """Fixes of ``inner`` projected onto the nearest road within ``snap_m``."""
+
+    def locate(self, rssi: Rssi, channel: ChannelParams) -> FixBatch:
+        out, near, on_road = self._projected(rssi, channel)
         if np.any(near):
             xy = out.xy.copy()
             xy[near] = on_road[near]
@@ -66,21 +70,15 @@ class RoadProjectionLocator:
 
 
 @dataclass(frozen=True)
-class RoadMLLocator:
+class RoadMLLocator(_RoadLocator):
     """Maximum likelihood along the roads near each fix of ``inner`` (within ``snap_m``)."""
 
-    inner: Locator
-    network: RoadNetwork
     anchors: FloatArray
-    snap_m: float
     candidate_m: float
     var_scale: float
 
     def locate(self, rssi: Rssi, channel: ChannelParams) -> FixBatch:
-        fx = self.inner.locate(rssi, channel)
-        if len(fx) == 0:
-            return fx
-        out, near, _ = _projected(fx, self.network, self.snap_m)
+        out, near, _ = self._projected(rssi, channel)
         if not np.any(near):
             return out
         ch = channel
