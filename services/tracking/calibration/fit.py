@@ -168,6 +168,22 @@ def _solve(
     return float(p0), float(g), offsets, cov
 
 
+@dataclass(frozen=True)
+class _FitOptions:
+    """What every fit of one ``fit_channel`` call shares."""
+
+    n_sensors: int
+    ridge_scale: float | None  # the sensor offsets' ridge per unit of residual variance
+    robust: bool
+    passes: int
+    min_points: int
+    min_log10_spread: float
+
+    def ridge(self, sigma: float) -> float:
+        """The ridge on the sensor offsets at a residual scale ``sigma`` (0: no prior)."""
+        return 0.0 if self.ridge_scale is None else self.ridge_scale * sigma**2
+
+
 def fit_channel(
     d_m: npt.ArrayLike,
     rssi_dbm: npt.ArrayLike,
@@ -218,8 +234,8 @@ def fit_channel(
     ns = int(n_sensors or 0)
     ridge_scale = None if offset_prior_db is None else 1.0 / offset_prior_db**2
     sub = None if sensor_all is None else sensor_all[keep]
-    args = (ns, ridge_scale, robust, passes, min_points, min_log10_spread)
-    fit = _fit_once(d_all[keep], r_all[keep], sub, *args)
+    opt = _FitOptions(ns, ridge_scale, robust, passes, min_points, min_log10_spread)
+    fit = _fit_once(d_all[keep], r_all[keep], sub, opt)
     if thr is None:
         return fit
     for _ in range(3):  # distance truncation: readings heard with probability ~0.99
@@ -228,7 +244,7 @@ def fit_channel(
         lim = 10.0 ** ((base - thr - 2.5 * fit.sigma_db) / (10.0 * max(fit.gamma, 0.1)))
         use = keep & (d_all <= lim)
         sub = None if sensor_all is None else sensor_all[use]
-        fit = _fit_once(d_all[use], r_all[use], sub, *args)
+        fit = _fit_once(d_all[use], r_all[use], sub, opt)
     if not np.any(censored):
         return fit
     # packets are also lost at random: estimate the loss rate where the mean is far above
@@ -242,7 +258,7 @@ def fit_channel(
     p_loss = float(np.sum(strong & censored)) / n_strong if n_strong >= 50 else 0.0
     p_loss = min(p_loss, 0.9)
     return _fit_tobit(
-        d_all, r_all, keep, censored, sensor_all, thr, fit, *args, p_loss=p_loss, tol_db=tol_db
+        d_all, r_all, keep, censored, sensor_all, thr, fit, opt, p_loss=p_loss, tol_db=tol_db
     )
 
 
@@ -254,12 +270,7 @@ def _fit_tobit(
     sensor: IntArray | None,
     threshold_dbm: FloatArray,
     start: ChannelFit,
-    n_sensors: int,
-    ridge_scale: float | None,
-    robust: bool,
-    passes: int,
-    min_points: int,
-    min_log10_spread: float,
+    opt: _FitOptions,
     *,
     p_loss: float = 0.0,
     tol_db: float = TOBIT_TOL_DB,
@@ -307,7 +318,7 @@ def _fit_tobit(
     def heard_weights(mu_h: FloatArray, sigma: float, strong: npt.NDArray[np.bool_]) -> None:
         """Biweights of the heard readings where truncation cannot skew the residuals."""
         w[:nh] = 1.0
-        if robust:
+        if opt.robust:
             sel = np.flatnonzero(strong)
             w[sel] = _robust_weights("biweight", y_h[sel] - mu_h[sel], sigma)
 
@@ -329,8 +340,7 @@ def _fit_tobit(
         delta = np.clip(lam * (alpha + lam), 1e-10, 1.0)
         w[nh:] = pi_c * delta
         z[nh:] = mu[nh:] - sigma * lam / delta
-        ridge = 0.0 if ridge_scale is None else ridge_scale * sigma**2
-        p0n, gn, offn, _ = _solve(x, z, w, sen, n_sensors, ridge)
+        p0n, gn, offn, _ = _solve(x, z, w, sen, opt.n_sensors, opt.ridge(sigma))
         mun = mean(p0n, gn, offn)
         # the scale: at the EM's fixed point (mean unchanged) its update reads
         # s^2 (n_heard - n_par + sum pi_c alpha lambda) = sum e^2 (e^2 clipped at 9 s^2
@@ -368,8 +378,7 @@ def _fit_tobit(
     heard_weights(mu[:nh], sigma, strong)
     w[nh:] = pi_c
     z[nh:] = mu[nh:] - sigma * lam
-    ridge = 0.0 if ridge_scale is None else ridge_scale * sigma**2
-    p0n, gn, offsets, cov = _solve(x, z, w, sen, n_sensors, ridge)
+    p0n, gn, offsets, cov = _solve(x, z, w, sen, opt.n_sensors, opt.ridge(sigma))
     return ChannelFit(
         p0_dbm=float(p0n),
         gamma=float(gn),
@@ -399,29 +408,24 @@ def _fit_once(
     d: FloatArray,
     r: FloatArray,
     sensor: IntArray | None,
-    n_sensors: int,
-    ridge_scale: float | None,
-    robust: bool,
-    passes: int,
-    min_points: int,
-    min_log10_spread: float,
+    opt: _FitOptions,
 ) -> ChannelFit:
     """One robust fit of the readings given (no censoring); refuses undetermined data."""
     n = d.size
     n_par = 2 + (0 if sensor is None else _n_distinct(sensor) - 1)
-    if n < max(min_points, n_par + 2):
+    if n < max(opt.min_points, n_par + 2):
         raise ValueError(f"fit_channel: too few readings ({n}) to fit {n_par} parameters")
     lg = np.log10(d)
     if sensor is None:
         spread = float(np.std(lg))
     else:
-        cnt = np.bincount(sensor, minlength=n_sensors).astype(float)
-        mean = np.bincount(sensor, weights=lg, minlength=n_sensors) / np.maximum(cnt, 1.0)
+        cnt = np.bincount(sensor, minlength=opt.n_sensors).astype(float)
+        mean = np.bincount(sensor, weights=lg, minlength=opt.n_sensors) / np.maximum(cnt, 1.0)
         spread = float(np.sqrt(np.mean((lg - mean[sensor]) ** 2)))
-    if spread < min_log10_spread:
+    if spread < opt.min_log10_spread:
         raise ValueError(
             f"fit_channel: distances too alike to determine gamma (spread of log10 d "
-            f"{spread:.3f} < {min_log10_spread})"
+            f"{spread:.3f} < {opt.min_log10_spread})"
         )
     x = -10.0 * lg
     w = np.ones(n)
@@ -429,21 +433,19 @@ def _fit_once(
     p0 = g = 0.0
     offsets: FloatArray | None = None
     cov = np.eye(2)
-    ridge = 0.0 if ridge_scale is None else ridge_scale
-    p0, g, offsets, cov = _solve(x, r, w, sensor, n_sensors, ridge)
-    for kind in ("huber", "biweight") if robust else ():
-        for _ in range(passes):
+    p0, g, offsets, cov = _solve(x, r, w, sensor, opt.n_sensors, opt.ridge(sigma))
+    for kind in ("huber", "biweight") if opt.robust else ():
+        for _ in range(opt.passes):
             e = r - p0 - g * x - (0.0 if offsets is None else offsets[sensor])
             sigma = max(_mad(e), 1e-6)
             w_new = _robust_weights(kind, e, sigma)
             stable = float(np.max(np.abs(w_new - w))) < 1e-4
             w = w_new
-            ridge = 0.0 if ridge_scale is None else ridge_scale * sigma**2
-            p0, g, offsets, cov = _solve(x, r, w, sensor, n_sensors, ridge)
+            p0, g, offsets, cov = _solve(x, r, w, sensor, opt.n_sensors, opt.ridge(sigma))
             if stable:
                 break
     e = r - p0 - g * x - (0.0 if offsets is None else offsets[sensor])
-    inliers = e[w > 0] if robust and np.count_nonzero(w > 0) > n_par else e
+    inliers = e[w > 0] if opt.robust and np.count_nonzero(w > 0) > n_par else e
     sigma = max(_mad(inliers), 1e-6)
     dof = max(n - n_par, 1)
     sigma_out = sigma * np.sqrt(n / dof)
