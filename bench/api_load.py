@@ -20,12 +20,30 @@ import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import AsyncIterator, Callable
 from typing import Any
 
 import orjson
-from websockets.asyncio.client import connect
+from websockets.asyncio.client import ClientConnection, connect
 
 __all__ = ["main"]
+
+
+def _ws_url(args: argparse.Namespace) -> str:
+    return f"{args.url.replace('http://', 'ws://')}/api/v1/ws?token={args.token}"
+
+
+async def _frames(
+    ws: ClientConnection, running: Callable[[], bool]
+) -> AsyncIterator[tuple[float, dict[str, Any]]]:
+    """Each frame received while ``running()`` (asked at least every 0.5 s), with the wall
+    clock (epoch ms) it arrived at."""
+    while running():
+        try:
+            text = await asyncio.wait_for(ws.recv(), 0.5)
+        except TimeoutError:
+            continue
+        yield time.time_ns() / 1e6, orjson.loads(text)
 
 
 async def http_load(args: argparse.Namespace) -> dict[str, Any]:
@@ -66,7 +84,7 @@ async def http_load(args: argparse.Namespace) -> dict[str, Any]:
 
 
 async def ws_load(args: argparse.Namespace) -> dict[str, Any]:
-    url = f"{args.url.replace('http://', 'ws://')}/api/v1/ws?token={args.token}"
+    url = _ws_url(args)
     sub = orjson.dumps({"op": "subscribe", "topic": "vehicle", "id": args.probe}).decode()
     delays: list[float] = []
     frames = Counter[str]()
@@ -86,13 +104,7 @@ async def ws_load(args: argparse.Namespace) -> dict[str, Any]:
             ready += 1
             if ready == args.clients:
                 all_ready.set()
-            while not stop.is_set():
-                try:
-                    text = await asyncio.wait_for(ws.recv(), 0.5)
-                except TimeoutError:
-                    continue
-                now_ms = time.time_ns() / 1e6
-                f = orjson.loads(text)
+            async for now_ms, f in _frames(ws, lambda: not stop.is_set()):
                 kind = f["type"]
                 frames[kind] += 1
                 if kind == "track" and all_ready.is_set():
@@ -120,7 +132,7 @@ async def sink(args: argparse.Namespace) -> dict[str, Any]:
     For each track frame: its delay (receive wall clock minus ``ts_ms``, which the feeder
     stamps at publish) and its ``(vehicle, ts_ms)``, to count distinct deliveries.
     """
-    url = f"{args.url.replace('http://', 'ws://')}/api/v1/ws?token={args.token}"
+    url = _ws_url(args)
     delays: list[float] = []
     seen: set[tuple[str, int]] = set()
     dropped = 0
@@ -139,13 +151,9 @@ async def sink(args: argparse.Namespace) -> dict[str, Any]:
             closed.set()
 
         threading.Thread(target=watch_stdin, daemon=True).start()
-        while time.monotonic() < stop_at and not closed.is_set():
-            try:
-                text = await asyncio.wait_for(ws.recv(), 0.5)
-            except TimeoutError:
-                continue
-            now_ms = time.time_ns() / 1e6
-            f = orjson.loads(text)
+        async for now_ms, f in _frames(
+            ws, lambda: time.monotonic() < stop_at and not closed.is_set()
+        ):
             if f["type"] == "track":
                 d = f["data"]
                 if d["status"] == "coasting":
