@@ -27,7 +27,7 @@ import contextlib
 import logging
 from collections import Counter, deque
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeVar
 
 from gateway.journal import Journal, entry_bytes, page_bytes
 from gateway.settings import GatewaySettings
@@ -42,6 +42,8 @@ from shared.site import Site
 __all__ = ["GatewayService"]
 
 log = logging.getLogger("parkwise.gateway")
+
+R = TypeVar("R")
 
 # shared.contracts.Identifier: what a Reject may name as its source
 
@@ -84,29 +86,29 @@ class GatewayService:
         now = self.clock_ms()
         try:
             if "/field/rssi/" in key:
-                station = self._source_of(key, parse_rssi_report)
-                out_r = self.validator.check_rssi(payload, now, station)
-                if isinstance(out_r, Refusal):
-                    await self._reject(out_r, key, payload, station, now)
+                rssi = await self._checked(
+                    key, payload, now, parse_rssi_report, self.validator.check_rssi
+                )
+                if rssi is None:
                     return False
-                meas = self._meas_keys.get(out_r.vehicle)
+                meas = self._meas_keys.get(rssi.vehicle)
                 if meas is None:
                     meas = self._remember(
                         self._meas_keys,
-                        out_r.vehicle,
-                        self.keys.measurement(out_r.vehicle, self.shards),
+                        rssi.vehicle,
+                        self.keys.measurement(rssi.vehicle, self.shards),
                     )
                 await self.bus.publish(meas, payload)
                 return True
             if "/field/occupancy/" in key:
-                sensor = self._source_of(key, parse_occupancy_report)
-                out_o = self.validator.check_occupancy(payload, now, sensor)
-                if isinstance(out_o, Refusal):
-                    await self._reject(out_o, key, payload, sensor, now)
+                occupancy = await self._checked(
+                    key, payload, now, parse_occupancy_report, self.validator.check_occupancy
+                )
+                if occupancy is None:
                     return False
-                n = self.journal.append(out_o.sensor, payload)
+                n = self.journal.append(occupancy.sensor, payload)
                 entry = entry_bytes(self.instance, self.journal.epoch, n, payload)
-                await self.bus.publish(self.keys.occupancy_change(out_o.sensor), entry)
+                await self.bus.publish(self.keys.occupancy_change(occupancy.sensor), entry)
                 return True
             self.counters["ignored_keys"] += 1
             return False
@@ -117,6 +119,23 @@ class GatewayService:
                 extra={"key": key, "error": str(exc)},
             )
             return False
+
+    async def _checked(
+        self,
+        key: str,
+        payload: bytes,
+        now: int,
+        parse: Callable[[str], Any],
+        check: Callable[[bytes, int, str], R | Refusal],
+    ) -> R | None:
+        """What ``check`` accepts of a message from the source its key names (``parse``), or
+        None once its refusal is published."""
+        source = self._source_of(key, parse)
+        out = check(payload, now, source)
+        if isinstance(out, Refusal):
+            await self._reject(out, key, payload, source, now)
+            return None
+        return out
 
     def _source_of(self, key: str, parse: Callable[[str], Any]) -> str:
         """The station or sensor a field key names (parsed once per key)."""
