@@ -4,7 +4,7 @@ import * as L from "leaflet";
 import uPlot from "uplot";
 import { api, Credential, loadSite, wsUrl } from "./api.js";
 import { fmtAge, fmtTime, h } from "./geo.js";
-import { LiveSocket } from "./live.js";
+import { LiveSocket, showLinkState } from "./live.js";
 import { planMap, setSpot, SPOT_STYLE, VehicleLayer } from "./plan.js";
 
 const $ = (id) => document.getElementById(id);
@@ -348,9 +348,7 @@ async function start(cred) {
   live = new LiveSocket({
     url: () => wsUrl({ token: cred.token }),
     onStatus(s) {
-      const text = { live: "live", connecting: "connecting", reconnecting: "offline · reconnecting", refused: "refused" };
-      $("link").dataset.state = s.state;
-      $("link").textContent = text[s.state];
+      showLinkState($("link"), s.state, "offline · reconnecting");
       if (s.state === "refused") signOut("Your session has ended: sign in again.");
     },
     onFrame(f) {

@@ -2,7 +2,7 @@
 import * as L from "leaflet";
 import { api, Credential, loadSite, wsUrl } from "./api.js";
 import { fmtAge, fmtDistance, fmtDuration, fmtTime, remainingAlong } from "./geo.js";
-import { LiveSocket } from "./live.js";
+import { LiveSocket, showLinkState } from "./live.js";
 import { planMap, setSpot, VehicleLayer } from "./plan.js";
 
 const $ = (id) => document.getElementById(id);
@@ -94,9 +94,7 @@ async function start(cred) {
   live = new LiveSocket({
     url: () => wsUrl({ token: cred.token }),
     onStatus(s) {
-      const text = { live: "live", connecting: "connecting", reconnecting: "offline · retrying", refused: "refused" };
-      $("link").dataset.state = s.state;
-      $("link").textContent = text[s.state];
+      showLinkState($("link"), s.state, "offline · retrying");
       if (s.state === "refused") unpaired("This phone is no longer paired.");
       if (s.state === "live") refreshSpots();
     },

@@ -7,6 +7,13 @@
 const PING_MS = 5_000;
 const SILENT_MS = 12_000;
 
+// Show a socket's state on its indicator (`reconnecting`: the words while it waits to retry).
+export function showLinkState(link, state, reconnecting) {
+  const text = { live: "live", connecting: "connecting", reconnecting, refused: "refused" };
+  link.dataset.state = state;
+  link.textContent = text[state];
+}
+
 export class LiveSocket {
   constructor({ url, onFrame, onStatus = () => {}, minDelayMs = 500, maxDelayMs = 30_000 }) {
     this.url = url; // a function: the URL of each new connection
