@@ -3,7 +3,7 @@ and everything reads it through ``ApiState``, never attribute by attribute."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, cast
+from typing import TYPE_CHECKING, Any, Generic, TypeVar, cast
 
 from fastapi import FastAPI
 
@@ -21,63 +21,42 @@ if TYPE_CHECKING:
 
 __all__ = ["ApiState"]
 
+T = TypeVar("T")
+
+
+class _Entry(Generic[T]):
+    """One entry of ``app.state``, read as a ``T`` (the attribute's name is the entry's)."""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
+
+    def __get__(self, state: ApiState, owner: type | None = None) -> T:
+        return cast("T", getattr(state._state, self.name))
+
 
 class ApiState:
     """``app.state``, typed: what ``create_app`` and its lifespan put there."""
 
     __slots__ = ("_state",)
 
+    settings: _Entry[ApiSettings] = _Entry()
+    site: _Entry[Site] = _Entry()
+    keys: _Entry[SiteKeys] = _Entry()
+    metrics: _Entry[ApiMetrics] = _Entry()
+    hub: _Entry[Hub] = _Entry()
+    authority: _Entry[Authority] = _Entry()
+    sensor_of_spot: _Entry[dict[str, Sensor]] = _Entry()
+    zone_names: _Entry[dict[str, str]] = _Entry()
+    # set by the lifespan: the bus, and what the API follows on it
+    bus: _Entry[Bus] = _Entry()
+    live: _Entry[LiveState] = _Entry()
+
     def __init__(self, app: FastAPI) -> None:
         self._state = app.state
 
-    def _get(self, name: str) -> Any:
-        return getattr(self._state, name)
-
-    @property
-    def settings(self) -> ApiSettings:
-        return cast("ApiSettings", self._get("settings"))
-
-    @property
-    def site(self) -> Site:
-        return cast("Site", self._get("site"))
-
-    @property
-    def keys(self) -> SiteKeys:
-        return cast("SiteKeys", self._get("keys"))
-
-    @property
-    def metrics(self) -> ApiMetrics:
-        return cast("ApiMetrics", self._get("metrics"))
-
-    @property
-    def hub(self) -> Hub:
-        return cast("Hub", self._get("hub"))
-
-    @property
-    def authority(self) -> Authority:
-        return cast("Authority", self._get("authority"))
-
-    @property
-    def sensor_of_spot(self) -> dict[str, Sensor]:
-        return cast("dict[str, Sensor]", self._get("sensor_of_spot"))
-
-    @property
-    def zone_names(self) -> dict[str, str]:
-        return cast("dict[str, str]", self._get("zone_names"))
-
-    @property
-    def bus(self) -> Bus:
-        """The bus (set by the lifespan)."""
-        return cast("Bus", self._get("bus"))
-
-    @property
-    def live(self) -> LiveState:
-        """What the API follows on the bus (set by the lifespan)."""
-        return cast("LiveState", self._get("live"))
-
     @property
     def ready_cache(self) -> tuple[float, Any]:
-        return cast("tuple[float, Any]", self._get("ready_cache"))
+        return cast("tuple[float, Any]", self._state.ready_cache)
 
     @ready_cache.setter
     def ready_cache(self, value: tuple[float, Any]) -> None:
