@@ -9,28 +9,25 @@ are read from the OpenAPI document, the API's own statement of them.
 from __future__ import annotations
 
 import re
-from collections.abc import Awaitable, Callable, MutableMapping
+from collections.abc import Callable
 from typing import Any
 
 import orjson
 from starlette.routing import compile_path
 
+from services.api.asgi import ASGIApp, HttpMiddleware, Receive, Scope, Send
+
 __all__ = ["MethodNotAllowed"]
 
-Scope = MutableMapping[str, Any]
-Message = MutableMapping[str, Any]
-Receive = Callable[[], Awaitable[Message]]
-Send = Callable[[Message], Awaitable[None]]
-ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 _METHODS = frozenset({"get", "put", "post", "delete", "options", "head", "patch", "trace"})
 
 
-class MethodNotAllowed:
+class MethodNotAllowed(HttpMiddleware):
     """Answer a request whose path is a documented operation's but whose method is none of
     that path's, with the documented methods in ``Allow``."""
 
     def __init__(self, app: ASGIApp, spec: Callable[[], dict[str, Any]]) -> None:
-        self.app = app
+        super().__init__(app)
         self.spec = spec
         self._paths: list[tuple[re.Pattern[str], frozenset[str]]] | None = None
 
@@ -42,10 +39,7 @@ class MethodNotAllowed:
             ]
         return self._paths
 
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
+    async def handle(self, scope: Scope, receive: Receive, send: Send) -> None:
         method = scope["method"]
         allowed: set[str] = set()
         for regex, methods in self._table():
