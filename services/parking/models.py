@@ -47,6 +47,16 @@ class Base(DeclarativeBase):
     """Declarative base of the parking tables."""
 
 
+class _SiteItem:
+    """The primary key of an item of a site: the site (its items go with it), then the id;
+    the first columns of its table."""
+
+    site_id: Mapped[str] = mapped_column(
+        ID, ForeignKey("site.id", ondelete="CASCADE"), primary_key=True, sort_order=-2
+    )
+    id: Mapped[str] = mapped_column(ID, primary_key=True, sort_order=-1)
+
+
 class SiteRow(Base):
     __tablename__ = "site"
     id: Mapped[str] = mapped_column(ID, primary_key=True)
@@ -57,26 +67,18 @@ class SiteRow(Base):
     loaded_ms: Mapped[int] = mapped_column(BigInteger)
 
 
-class ZoneRow(Base):
+class ZoneRow(_SiteItem, Base):
     __tablename__ = "zone"
-    site_id: Mapped[str] = mapped_column(
-        ID, ForeignKey("site.id", ondelete="CASCADE"), primary_key=True
-    )
-    id: Mapped[str] = mapped_column(ID, primary_key=True)
     name: Mapped[str] = mapped_column(String(200))
     polygon: Mapped[list[list[float]]] = mapped_column(JSON)
 
 
-class SpotRow(Base):
+class SpotRow(_SiteItem, Base):
     __tablename__ = "spot"
     __table_args__ = (
         ForeignKeyConstraint(["site_id", "zone_id"], ["zone.site_id", "zone.id"]),
         Index("ix_spot_zone", "site_id", "zone_id"),
     )
-    site_id: Mapped[str] = mapped_column(
-        ID, ForeignKey("site.id", ondelete="CASCADE"), primary_key=True
-    )
-    id: Mapped[str] = mapped_column(ID, primary_key=True)
     zone_id: Mapped[str] = mapped_column(ID)
     lat: Mapped[float] = mapped_column(Float)
     lon: Mapped[float] = mapped_column(Float)
@@ -85,16 +87,12 @@ class SpotRow(Base):
     closed: Mapped[bool] = mapped_column(Boolean, default=False)
 
 
-class SensorRow(Base):
+class SensorRow(_SiteItem, Base):
     __tablename__ = "sensor"
     __table_args__ = (
         ForeignKeyConstraint(["site_id", "spot_id"], ["spot.site_id", "spot.id"]),
         UniqueConstraint("site_id", "spot_id", name="uq_sensor_spot"),
     )
-    site_id: Mapped[str] = mapped_column(
-        ID, ForeignKey("site.id", ondelete="CASCADE"), primary_key=True
-    )
-    id: Mapped[str] = mapped_column(ID, primary_key=True)
     spot_id: Mapped[str] = mapped_column(ID)
     p0_dbm: Mapped[float | None] = mapped_column(Float, nullable=True)
     last_seen_ms: Mapped[int | None] = mapped_column(BigInteger, nullable=True)
@@ -135,12 +133,8 @@ class OccupancyEventRow(Base):
     seq: Mapped[int | None] = mapped_column(BigInteger, nullable=True)
 
 
-class PanelRow(Base):
+class PanelRow(_SiteItem, Base):
     __tablename__ = "panel"
-    site_id: Mapped[str] = mapped_column(
-        ID, ForeignKey("site.id", ondelete="CASCADE"), primary_key=True
-    )
-    id: Mapped[str] = mapped_column(ID, primary_key=True)
     name: Mapped[str] = mapped_column(String(200))
     lat: Mapped[float] = mapped_column(Float)
     lon: Mapped[float] = mapped_column(Float)

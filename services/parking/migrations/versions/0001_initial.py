@@ -10,12 +10,12 @@ from __future__ import annotations
 import sqlalchemy as sa
 from alembic import op
 
+from services.parking.migrations.columns import ID, site_item_key
+
 revision = "0001"
 down_revision = None
 branch_labels = None
 depends_on = None
-
-ID = sa.String(64)
 
 
 def upgrade() -> None:
@@ -30,15 +30,13 @@ def upgrade() -> None:
     )
     op.create_table(
         "zone",
-        sa.Column("site_id", ID, sa.ForeignKey("site.id", ondelete="CASCADE"), primary_key=True),
-        sa.Column("id", ID, primary_key=True),
+        *site_item_key(),
         sa.Column("name", sa.String(200), nullable=False),
         sa.Column("polygon", sa.JSON(), nullable=False),
     )
     op.create_table(
         "spot",
-        sa.Column("site_id", ID, sa.ForeignKey("site.id", ondelete="CASCADE"), primary_key=True),
-        sa.Column("id", ID, primary_key=True),
+        *site_item_key(),
         sa.Column("zone_id", ID, nullable=False),
         sa.Column("lat", sa.Float(), nullable=False),
         sa.Column("lon", sa.Float(), nullable=False),
@@ -50,8 +48,7 @@ def upgrade() -> None:
     op.create_index("ix_spot_zone", "spot", ["site_id", "zone_id"])
     op.create_table(
         "sensor",
-        sa.Column("site_id", ID, sa.ForeignKey("site.id", ondelete="CASCADE"), primary_key=True),
-        sa.Column("id", ID, primary_key=True),
+        *site_item_key(),
         sa.Column("spot_id", ID, nullable=False),
         sa.Column("p0_dbm", sa.Float(), nullable=True),
         sa.Column("last_seen_ms", sa.BigInteger(), nullable=True),
@@ -75,8 +72,7 @@ def upgrade() -> None:
     op.create_index("ix_event_spot_time", "occupancy_event", ["site_id", "spot_id", "ts_ms"])
     op.create_table(
         "panel",
-        sa.Column("site_id", ID, sa.ForeignKey("site.id", ondelete="CASCADE"), primary_key=True),
-        sa.Column("id", ID, primary_key=True),
+        *site_item_key(),
         sa.Column("name", sa.String(200), nullable=False),
         sa.Column("lat", sa.Float(), nullable=False),
         sa.Column("lon", sa.Float(), nullable=False),

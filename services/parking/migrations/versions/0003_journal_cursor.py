@@ -11,12 +11,12 @@ from __future__ import annotations
 import sqlalchemy as sa
 from alembic import op
 
+from services.parking.migrations.columns import ID
+
 revision = "0003"
 down_revision = "0002"
 branch_labels = None
 depends_on = None
-
-ID = sa.String(64)
 
 
 def upgrade() -> None:
