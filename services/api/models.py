@@ -47,6 +47,12 @@ def _examples(*items: dict[str, Any]) -> ConfigDict:
     return ConfigDict(json_schema_extra={"examples": list(items)})
 
 
+def _example_of(contract: type[BaseModel]) -> dict[str, Any]:
+    """The first example of a wire contract, for the API's models that carry or extend it."""
+    example: dict[str, Any] = contract.model_json_schema()["examples"][0]
+    return example
+
+
 class ErrorOut(BaseModel):
     detail: str = Field(description="What went wrong")
     model_config = _examples({"detail": "unknown zone"})
@@ -201,24 +207,8 @@ class VehicleOut(TrackEstimate):
     )
     model_config = _examples(
         {
-            "v": 1,
-            "vehicle": "car-17",
-            "ts_ms": 1765533600123,
-            "lat": 41.5012,
-            "lon": 2.1105,
-            "x_m": 31.2,
-            "y_m": 27.4,
-            "vx_mps": 2.1,
-            "vy_mps": 1.8,
-            "speed_mps": 2.77,
-            "heading_deg": 49.4,
-            "cov_xy_m2": [[1.2, 0.3], [0.3, 1.1]],
+            **_example_of(TrackEstimate),
             "confidence_radius_m": 2.98,
-            "model_probs": {"cv": 0.93, "ct": 0.07},
-            "status": "confirmed",
-            "road": "R1",
-            "along_m": 41.3,
-            "fix_method": "ml",
             "trail": [[1765533599123, 41.50118, 2.11047]],
         }
     )
@@ -349,18 +339,7 @@ class RejectsOut(BaseModel):
             "bad_keys": 0,
             "ignored_keys": 0,
             "by_reason": [{"kind": "rssi", "reason": "unknown_sensor", "count": 7}],
-            "recent": [
-                {
-                    "v": 1,
-                    "kind": "rssi",
-                    "reason": "unknown_sensor",
-                    "detail": "sensor 'S99'",
-                    "source": "obu-17",
-                    "key": "parkwise/uab-campus/field/rssi/obu-17",
-                    "size_bytes": 118,
-                    "gateway_ms": 1765533600200,
-                }
-            ],
+            "recent": [_example_of(Reject)],
         }
     )
 
