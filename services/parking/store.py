@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -356,17 +356,7 @@ class AuditRecord:
 
 def record_audit(session: Session, site_id: str, record: AuditRecord) -> None:
     """Append an operator action to the audit trail."""
-    session.add(
-        AuditRow(
-            site_id=site_id,
-            ts_ms=record.ts_ms,
-            actor=record.actor,
-            action=record.action,
-            target=record.target,
-            reason=record.reason,
-            result=record.result,
-        )
-    )
+    session.add(AuditRow(site_id=site_id, **asdict(record)))
 
 
 def audit_records(
