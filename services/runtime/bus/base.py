@@ -626,7 +626,7 @@ class BaseBus(ABC):
     # --- for the implementations ----------------------------------------------------------
 
     def _subscription(
-        self, key_expr: str, maxsize: int | None, withdraw: Callable[[], None]
+        self, key_expr: str, maxsize: int | None, withdraw: Callable[[], object]
     ) -> Subscription[T]:
         """A subscription kept until it or the bus is closed; closing it calls ``withdraw``."""
 
@@ -638,7 +638,7 @@ class BaseBus(ABC):
         self._subs.add(subscription)
         return subscription
 
-    def _declaration(self, kind: type[D], key_expr: str, withdraw: Callable[[], None]) -> D:
+    def _declaration(self, kind: type[D], key_expr: str, withdraw: Callable[[], object]) -> D:
         """A token or queryable kept until it or the bus is closed; closing it calls
         ``withdraw``."""
         declaration: D

@@ -60,19 +60,12 @@ class _Sub(Generic[T]):
     local: bool = True
 
 
-@dataclass(eq=False, slots=True)
-class _Queryable:
-    owner: MemoryBus
-    key_expr: str
-    handler: QueryHandler
-
-
 class MemoryNetwork:
     """What connects ``MemoryBus`` sessions: subscriptions, queryables and tokens."""
 
     def __init__(self) -> None:
         self._subs: list[_Sub[Sample]] = []
-        self._queryables: list[_Queryable] = []
+        self._queryables: dict[Queryable, QueryHandler] = {}
         self._watches: list[_Sub[LivelinessEvent]] = []
         self._tokens: Counter[str] = Counter()
 
@@ -148,10 +141,14 @@ class MemoryBus(BaseBus):
         self, selector: str, query: Query, timeout_s: float
     ) -> tuple[list[Reply], bool]:
         """Run every matching queryable's handler concurrently; cancel the late ones."""
-        matching = [q for q in self.network._queryables if intersects(q.key_expr, query.key)]
+        matching = [
+            handler
+            for queryable, handler in self.network._queryables.items()
+            if intersects(queryable.key_expr, query.key)
+        ]
         if not matching:
             return [], False
-        tasks = [asyncio.ensure_future(answer(q.handler, query)) for q in matching]
+        tasks = [asyncio.ensure_future(answer(handler, query)) for handler in matching]
         for task in tasks:
             task.add_done_callback(self._tasks.discard)
         self._tasks.update(tasks)
@@ -166,11 +163,9 @@ class MemoryBus(BaseBus):
         return replies, bool(pending)
 
     def _declare_queryable(self, key_expr: str, handler: QueryHandler) -> Queryable:
-        entry = _Queryable(self, key_expr, handler)
-        queryable = self._declaration(
-            Queryable, key_expr, lambda: self.network._queryables.remove(entry)
-        )
-        self.network._queryables.append(entry)
+        queryables = self.network._queryables
+        queryable = self._declaration(Queryable, key_expr, lambda: queryables.pop(queryable))
+        queryables[queryable] = handler
         return queryable
 
     def _declare_token(self, key: str) -> Token:
