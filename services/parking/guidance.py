@@ -44,6 +44,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from services.parking.deadlines import pop_due
 from services.parking.graph import GuidanceConfig, RoadGraph, Start
 from services.parking.occupancy import SpotChange, SpotState
 from shared.arrays import FloatArray, IntArray
@@ -308,9 +309,7 @@ class GuidanceEngine:
     def expire(self, now_ms: int) -> list[Hold]:
         """End the holds whose time is up (``expires_ms <= now_ms``)."""
         out: list[Hold] = []
-        heap = self._expiry
-        while heap and heap[0][0] <= now_ms:
-            expires, vehicle, k = heapq.heappop(heap)
+        for expires, vehicle, k in pop_due(self._expiry, now_ms):
             hold = self._holds.get(vehicle)
             if hold is not None and hold.expires_ms == expires and self._index[hold.spot] == k:
                 released = self.release(vehicle)

@@ -47,6 +47,7 @@ from dataclasses import dataclass
 from enum import StrEnum
 from typing import TYPE_CHECKING, Literal
 
+from services.parking.deadlines import pop_due
 from shared.contracts import OccupancyReport
 
 if TYPE_CHECKING:
@@ -404,9 +405,7 @@ class OccupancyBook:
     def expire(self, now_ms: int) -> list[SpotChange]:
         """Mark spots whose sensor has been silent for the timeout ``unknown``."""
         out: list[SpotChange] = []
-        heap = self._deadlines
-        while heap and heap[0][0] <= now_ms:
-            deadline, i, ts = heapq.heappop(heap)
+        for deadline, i, ts in pop_due(self._deadlines, now_ms):
             key = self._sensors[i].key
             if key is None or key[0] != ts:
                 continue  # superseded by a newer report
