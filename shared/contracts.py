@@ -42,6 +42,7 @@ __all__ = [
     "SpotState",
     "TrackEstimate",
     "TrackStatus",
+    "TrendName",
     "ZoneState",
     "confidence_radius_m",
     "decode",
@@ -250,6 +251,7 @@ class Reject(_Contract):
 
 SpotStatus = Literal["free", "occupied", "unknown", "closed"]
 ZoneStatusName = Literal["spacesAvailable", "almostFull", "full"]
+TrendName = Literal["increasing", "decreasing", "stable"]
 
 
 class SpotState(_Contract):
@@ -275,7 +277,7 @@ class ZoneState(_Contract):
     closed: int = Field(ge=0)
     occupancy: float = Field(ge=0.0, le=1.0)
     status: ZoneStatusName
-    trend: Literal["increasing", "decreasing", "stable"]
+    trend: TrendName
     ts_ms: EpochMs
 
 

@@ -29,6 +29,7 @@ from shared.contracts import (
     Reject,
     SpotStatus,
     TrackStatus,
+    TrendName,
     ZoneStatusName,
     decode,
     validate,
@@ -216,7 +217,7 @@ class SiteSummary(_Reply):
     closed: int = Field(ge=0)
     occupancy: float = Field(ge=0.0, le=1.0)
     status: ZoneStatusName
-    trend: Literal["increasing", "decreasing", "stable"]
+    trend: TrendName
     ts_ms: EpochMs
     vehicles: int = Field(ge=0)
     holds: int = Field(ge=0)

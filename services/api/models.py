@@ -6,7 +6,15 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from shared.contracts import PanelState, Reject, TrackEstimate, ZoneState
+from shared.contracts import (
+    PanelState,
+    Reject,
+    SpotStatus,
+    TrackEstimate,
+    TrendName,
+    ZoneState,
+    ZoneStatusName,
+)
 from shared.ids import Identifier
 
 __all__ = [
@@ -31,10 +39,6 @@ __all__ = [
     "VehicleOut",
     "ZoneOut",
 ]
-
-SpotStatus = Literal["free", "occupied", "unknown", "closed"]
-ZoneStatus = Literal["spacesAvailable", "almostFull", "full"]
-Trend = Literal["increasing", "decreasing", "stable"]
 
 
 # fixed-length number arrays, described as arrays of numbers with a length: what every
@@ -95,8 +99,8 @@ class SiteOut(BaseModel):
     unknown: int
     closed: int
     occupancy: float = Field(description="Occupied share of the spots in service, 0..1")
-    status: ZoneStatus
-    trend: Trend
+    status: ZoneStatusName
+    trend: TrendName
     vehicles: int = Field(description="Vehicles with a live track")
     holds: int = Field(description="Spots held for guided vehicles")
     ts_ms: int

@@ -44,7 +44,7 @@ from services.api.models import (
 )
 from services.api.state import ApiState
 from services.runtime.clock import wall_ms
-from shared.contracts import ZoneState, confidence_radius_m
+from shared.contracts import SpotStatus, ZoneState, confidence_radius_m
 from shared.ids import ID_MAX_LENGTH, IDENTIFIER_PATTERN
 from shared.replies import SpotItem
 
@@ -236,7 +236,7 @@ async def spots(
     zone: Annotated[
         str | None, Query(pattern=IDENTIFIER_PATTERN, min_length=1, max_length=ID_MAX_LENGTH)
     ] = None,
-    status: Literal["free", "occupied", "unknown", "closed"] | None = None,
+    status: SpotStatus | None = None,
     bbox: Annotated[
         str | None,
         Query(

@@ -51,7 +51,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 
 if TYPE_CHECKING:
-    from shared.contracts import SpotState, ZoneState
+    from shared.contracts import SpotState, SpotStatus, TrendName, ZoneState, ZoneStatusName
     from shared.site import Site
 
 __all__ = [
@@ -84,9 +84,6 @@ __all__ = [
 ]
 
 Entity = dict[str, Any]
-SpotStatusName = Literal["free", "occupied", "unknown", "closed"]
-ZoneStatusName = Literal["spacesAvailable", "almostFull", "full"]
-TrendName = Literal["increasing", "decreasing", "stable"]
 
 PARKING_CONTEXT = (
     "https://raw.githubusercontent.com/smart-data-models/dataModel.Parking/master/context.jsonld"
@@ -116,7 +113,7 @@ class SpotView:
 
     spot: str
     zone: str
-    status: SpotStatusName
+    status: SpotStatus
     ts_ms: int | None
     lat: float
     lon: float
