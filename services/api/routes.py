@@ -206,14 +206,8 @@ async def zone_detail(
 
 def _spot_out(state: ApiState, item: SpotItem) -> SpotOut:
     sensor = state.sensor_of_spot[item.spot]
-    return SpotOut(
-        spot=item.spot,
-        zone=item.zone,
-        sensor=sensor.id,
-        status=item.status,
-        ts_ms=item.ts_ms,
-        lat=sensor.lat,
-        lon=sensor.lon,
+    return SpotOut.model_validate(
+        {**item.model_dump(), "sensor": sensor.id, "lat": sensor.lat, "lon": sensor.lon}
     )
 
 
@@ -383,18 +377,7 @@ async def vehicle_history(
 )
 async def guidance(parking: ParkingDep, vehicle: Id, _: VehicleReader) -> GuidanceOut:
     g = await parking.guide(vehicle)
-    return GuidanceOut(
-        vehicle=g.vehicle,
-        spot=g.spot,
-        zone=g.zone,
-        spot_lat=g.spot_lat,
-        spot_lon=g.spot_lon,
-        distance_m=g.distance_m,
-        eta_s=g.eta_s,
-        route=[list(p) for p in g.route_latlon],
-        roads=list(g.roads),
-        hold_expires_ms=g.hold_expires_ms,
-    )
+    return GuidanceOut.model_validate({**g.model_dump(), "route": g.route_latlon})
 
 
 @api_router.delete(
