@@ -136,10 +136,10 @@ class TrackPipeline:
             else:
                 cont_rows.append(row)
         recs: dict[int, TrackRecord] = {}
-        if new_rows:
-            self._initiate([reports[admitted[r]] for r in new_rows], fx, np.array(new_rows), recs)
-        if cont_rows:
-            self._continue([reports[admitted[r]] for r in cont_rows], fx, np.array(cont_rows), recs)
+        for group, apply in ((new_rows, self._initiate), (cont_rows, self._continue)):
+            if group:
+                batch = [reports[admitted[r]] for r in group]
+                recs.update(zip(group, apply(batch, fx, np.array(group)), strict=True))
         rows = sorted(recs)
         if rows:
             stamps = [(reports[admitted[r]].vehicle, reports[admitted[r]].ts_ms) for r in rows]
@@ -149,21 +149,20 @@ class TrackPipeline:
         return results
 
     def _initiate(
-        self,
-        reports: Sequence[RssiReport],
-        fx: FixBatch,
-        rows: IntArray,
-        recs: dict[int, TrackRecord],
-    ) -> None:
+        self, reports: Sequence[RssiReport], fx: FixBatch, rows: IntArray
+    ) -> list[TrackRecord]:
+        """Start (or restart) the tracks of ``reports`` on their fixes ``fx[rows]``."""
         for rep in reports:
             old = self.lifecycle.tracks.get(rep.vehicle)
             if old is not None:
                 self._release(old)
         slots, roads = self.motion.start(fx, rows)
-        for r, rep, slot, road in zip(rows, reports, slots, roads, strict=True):
+        started = []
+        for rep, slot, road in zip(reports, slots, roads, strict=True):
             rec = self.lifecycle.start(rep.vehicle, int(slot), rep.ts_ms)
             rec.road = int(road)
-            recs[int(r)] = rec
+            started.append(rec)
+        return started
 
     def _release(self, rec: TrackRecord) -> None:
         if rec.slot < 0:
@@ -172,12 +171,9 @@ class TrackPipeline:
         rec.slot = -1
 
     def _continue(
-        self,
-        reports: Sequence[RssiReport],
-        fx: FixBatch,
-        rows: IntArray,
-        recs: dict[int, TrackRecord],
-    ) -> None:
+        self, reports: Sequence[RssiReport], fx: FixBatch, rows: IntArray
+    ) -> list[TrackRecord]:
+        """Correct the tracks of ``reports`` with their fixes ``fx[rows]``."""
         lc = self.lifecycle
         tracks = [lc.tracks[rep.vehicle] for rep in reports]
         dt = np.array(
@@ -190,13 +186,11 @@ class TrackPipeline:
         c = self.motion.correct(Round(tracks, fx, rows, dt, self._gated))
         if c.road_changes:
             self.counters["road_changes"] += c.road_changes
-        for r, rep, rec, accepted, fix_ok in zip(
-            rows, reports, tracks, c.accepted, c.ok, strict=True
-        ):
+        for rep, rec, accepted, fix_ok in zip(reports, tracks, c.accepted, c.ok, strict=True):
             if fix_ok and not accepted:
                 self.counters["gated_fixes"] += 1
             lc.record(rec, rep.ts_ms, bool(accepted))
-            recs[int(r)] = rec
+        return tracks
 
     def _gated(self, tracks: Sequence[TrackRecord], nis: FloatArray) -> npt.NDArray[np.bool_]:
         """Outlier fixes: only confirmed tracks gate (a young track's velocity is unknown)."""
