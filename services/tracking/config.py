@@ -12,7 +12,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
-from services.tracking.filters import IMMParams
+from services.tracking.filters import BatchedIMM, BatchedKF1D, IMMParams
 from services.tracking.lifecycle import LifecycleParams
 from services.tracking.localization.base import Locator
 from services.tracking.localization.locators import (
@@ -22,7 +22,13 @@ from services.tracking.localization.locators import (
     WAPMLocator,
 )
 from services.tracking.localization.road_constraint import RoadMLLocator, RoadProjectionLocator
-from services.tracking.motion import AlongRoadMotion, MotionModel, PlanarMotion, RawMotion
+from services.tracking.motion import (
+    AlongRoadMotion,
+    MotionModel,
+    MotionTuning,
+    PlanarMotion,
+    RawMotion,
+)
 from shared.arrays import FloatArray
 from shared.roads import RoadNetwork
 
@@ -39,6 +45,8 @@ __all__ = [
 Positioning = Literal["ml", "wapm", "wapm-study", "multilat"]
 RoadMode = Literal["none", "project", "road-ml"]
 Motion = Literal["raw", "cv", "ct", "imm", "kf1d"]
+
+BANK_SLOTS = 256  # the slots a filter bank starts with (it grows on demand)
 
 
 @dataclass(frozen=True)
@@ -131,18 +139,12 @@ def build_motion(config: TrackerConfig, network: RoadNetwork) -> MotionModel:
     """The motion model of ``config``."""
     if config.motion == "raw":
         return RawMotion()
-    if config.motion == "kf1d":
-        return AlongRoadMotion(
-            config.sigma_1d_mps2,
-            network,
-            across_road_m=config.across_road_m,
-            init_speed_sigma_mps=config.init_speed_sigma_mps,
-        )
-    return PlanarMotion(
-        config.imm_params,
-        network,
+    tuning = MotionTuning(
         across_road_m=config.across_road_m,
         road_snap_m=config.road_snap_m,
         init_speed_sigma_mps=config.init_speed_sigma_mps,
         init_omega_sigma_radps=config.init_omega_sigma_radps,
     )
+    if config.motion == "kf1d":
+        return AlongRoadMotion(BatchedKF1D(config.sigma_1d_mps2, BANK_SLOTS), network, tuning)
+    return PlanarMotion(BatchedIMM(config.imm_params, BANK_SLOTS), network, tuning)

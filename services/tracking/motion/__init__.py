@@ -6,7 +6,7 @@
 """
 
 from services.tracking.motion.along_road import AlongRoadMotion
-from services.tracking.motion.base import Correction, Gate, Kinematics, MotionModel
+from services.tracking.motion.base import Correction, Gate, Kinematics, MotionModel, MotionTuning
 from services.tracking.motion.planar import PlanarMotion
 from services.tracking.motion.raw import RawMotion
 
@@ -16,6 +16,7 @@ __all__ = [
     "Gate",
     "Kinematics",
     "MotionModel",
+    "MotionTuning",
     "PlanarMotion",
     "RawMotion",
 ]

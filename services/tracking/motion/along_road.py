@@ -18,32 +18,16 @@ import numpy as np
 from services.tracking.filters import BatchedKF1D
 from services.tracking.lifecycle import TrackRecord
 from services.tracking.localization.base import FixBatch
-from services.tracking.motion.base import Correction, Kinematics, Round
-from services.tracking.snapshot import PartState
+from services.tracking.motion.base import BankMotion, Correction, Kinematics, Round
 from shared.arrays import FloatArray, IntArray
-from shared.roads import RoadNetwork
 
 __all__ = ["AlongRoadMotion"]
 
 
-class AlongRoadMotion:
+class AlongRoadMotion(BankMotion[BatchedKF1D]):
     """Tracks along the roads in a ``BatchedKF1D``."""
 
     needs_road = True
-
-    def __init__(
-        self,
-        sigma_mps2: float,
-        network: RoadNetwork,
-        *,
-        across_road_m: float,
-        init_speed_sigma_mps: float,
-        capacity: int = 256,
-    ) -> None:
-        self.network = network
-        self.across_road_m = across_road_m
-        self.init_speed_sigma_mps = init_speed_sigma_mps
-        self.bank = BatchedKF1D(sigma_mps2, capacity=capacity)
 
     def start(self, fx: FixBatch, rows: IntArray) -> tuple[IntArray, IntArray]:
         k = len(rows)
@@ -51,12 +35,9 @@ class AlongRoadMotion:
         x0 = np.column_stack([fx.along[rows], np.zeros(k)])
         P0 = np.zeros((k, 2, 2))
         P0[:, 0, 0] = np.maximum(fx.var_along[rows], 0.05)
-        P0[:, 1, 1] = self.init_speed_sigma_mps**2
+        P0[:, 1, 1] = self.tuning.init_speed_sigma_mps**2
         self.bank.initiate(slots, x0, P0)
         return slots.astype(np.int64), fx.road[rows].copy()
-
-    def release(self, slot: int) -> None:
-        self.bank.release(np.array([slot]))
 
     def _switch_roads(self, tracks: Sequence[TrackRecord], fx: FixBatch, rows: IntArray) -> int:
         """Carry each track whose fix is on another road onto it; how many were."""
@@ -107,7 +88,7 @@ class AlongRoadMotion:
         nrm = np.column_stack([-tan[:, 1], tan[:, 0]])
         cov = (
             P[:, 0, 0, None, None] * tan[:, :, None] * tan[:, None, :]
-            + (self.across_road_m**2) * nrm[:, :, None] * nrm[:, None, :]
+            + (self.tuning.across_road_m**2) * nrm[:, :, None] * nrm[:, None, :]
         )
         return Kinematics(
             pos=pos,
@@ -117,9 +98,3 @@ class AlongRoadMotion:
             road=road,
             along=x[:, 0],
         )
-
-    def export_state(self) -> PartState:
-        return self.bank.export_state()
-
-    def import_state(self, state: PartState) -> None:
-        self.bank.import_state(state)

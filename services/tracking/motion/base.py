@@ -12,18 +12,43 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Generic, Protocol, TypeVar, runtime_checkable
+
+import numpy as np
+import numpy.typing as npt
 
 from services.tracking.lifecycle import TrackRecord
 from services.tracking.localization.base import FixBatch
 from services.tracking.snapshot import PartState
 from shared.arrays import BoolArray, FloatArray, IntArray
+from shared.roads import RoadNetwork
 
-__all__ = ["Correction", "Gate", "Kinematics", "MotionModel", "Round"]
+__all__ = [
+    "BankMotion",
+    "Correction",
+    "FilterBank",
+    "Gate",
+    "Kinematics",
+    "MotionModel",
+    "MotionTuning",
+    "Round",
+]
 
 
 # which fixes are outliers, given the tracks and the fixes' normalised innovations squared
 Gate = Callable[[Sequence[TrackRecord], FloatArray], BoolArray]
+
+
+@dataclass(frozen=True)
+class MotionTuning:
+    """What the filters take from the tracker's configuration beside their own parameters:
+    a road fix's spread across the road, how near a road the estimate's road is, and the
+    spread of a new track's speed and turn rate."""
+
+    across_road_m: float
+    road_snap_m: float
+    init_speed_sigma_mps: float
+    init_omega_sigma_radps: float
 
 
 @dataclass(frozen=True)
@@ -98,3 +123,41 @@ class MotionModel(Protocol):
     def import_state(self, state: PartState) -> None:
         """Go on from a state of ``export_state``."""
         ...
+
+
+class FilterBank(Protocol):
+    """What ``BankMotion`` needs of a filter bank beside the model's own calls."""
+
+    def release(self, idx: npt.ArrayLike) -> None:
+        """Free the slots ``idx``."""
+        ...
+
+    def export_state(self) -> PartState:
+        """The bank's state for a snapshot."""
+        ...
+
+    def import_state(self, state: PartState) -> None:
+        """Take over a snapshot's state."""
+        ...
+
+
+B = TypeVar("B", bound=FilterBank)
+
+
+class BankMotion(Generic[B]):
+    """A motion model whose tracks are the slots of one filter bank, on the roads of
+    ``network``: a released track frees its slot, and the bank is the snapshot."""
+
+    def __init__(self, bank: B, network: RoadNetwork, tuning: MotionTuning) -> None:
+        self.bank = bank
+        self.network = network
+        self.tuning = tuning
+
+    def release(self, slot: int) -> None:
+        self.bank.release(np.array([slot]))
+
+    def export_state(self) -> PartState:
+        return self.bank.export_state()
+
+    def import_state(self, state: PartState) -> None:
+        self.bank.import_state(state)

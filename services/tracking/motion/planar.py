@@ -6,7 +6,7 @@ covariance ``C`` off the roads is measured as it is; a road fix with along-road 
 ``R = s2 t t' + c^2 n n'`` (``t``, ``n`` the road's unit tangent and normal, ``s2`` at least
 0.05 m^2). A track starts at its first fix with zero velocity and turn rate
 (``filters.models.initial_state``); NIS ``d' (H P H' + R)^-1 d`` of the combined prediction.
-The road under an estimate is the nearest within ``road_snap_m``.
+The road under an estimate is the nearest within ``MotionTuning.road_snap_m``.
 """
 
 from __future__ import annotations
@@ -15,42 +15,25 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from services.tracking.filters import BatchedIMM, IMMParams, initial_state
+from services.tracking.filters import BatchedIMM, initial_state
 from services.tracking.filters.models import model_family
 from services.tracking.lifecycle import TrackRecord
 from services.tracking.localization.base import FixBatch
-from services.tracking.motion.base import Correction, Kinematics, Round
-from services.tracking.snapshot import PartState
+from services.tracking.motion.base import BankMotion, Correction, Kinematics, MotionTuning, Round
 from shared.arrays import FloatArray, IntArray
 from shared.roads import RoadNetwork
 
 __all__ = ["PlanarMotion"]
 
 
-class PlanarMotion:
+class PlanarMotion(BankMotion[BatchedIMM]):
     """2-D tracks in a ``BatchedIMM`` (one model alone is a plain KF-CV or EKF-CT)."""
 
     needs_road = False
 
-    def __init__(
-        self,
-        params: IMMParams,
-        network: RoadNetwork,
-        *,
-        across_road_m: float,
-        road_snap_m: float,
-        init_speed_sigma_mps: float,
-        init_omega_sigma_radps: float,
-        capacity: int = 256,
-    ) -> None:
-        self.params = params
-        self.network = network
-        self.across_road_m = across_road_m
-        self.road_snap_m = road_snap_m
-        self.init_speed_sigma_mps = init_speed_sigma_mps
-        self.init_omega_sigma_radps = init_omega_sigma_radps
-        self.bank = BatchedIMM(params, capacity=capacity)
-        self._families = [model_family(n) for n in params.models]  # fixed-rate CT is CT
+    def __init__(self, bank: BatchedIMM, network: RoadNetwork, tuning: MotionTuning) -> None:
+        super().__init__(bank, network, tuning)
+        self._families = [model_family(n) for n in bank.params.models]  # fixed-rate CT is CT
 
     def measurement(self, fx: FixBatch, rows: IntArray) -> tuple[FloatArray, FloatArray]:
         """2-D measurement and covariance of the fixes ``rows`` (road-aware where on a road)."""
@@ -61,7 +44,7 @@ class PlanarMotion:
             t = fx.tangent[rows][on]
             n = np.column_stack([-t[:, 1], t[:, 0]])
             s2 = np.maximum(fx.var_along[rows][on], 0.05)
-            c2 = self.across_road_m**2
+            c2 = self.tuning.across_road_m**2
             R[on] = s2[:, None, None] * t[:, :, None] * t[:, None, :] + c2 * (
                 n[:, :, None] * n[:, None, :]
             )
@@ -70,12 +53,10 @@ class PlanarMotion:
     def start(self, fx: FixBatch, rows: IntArray) -> tuple[IntArray, IntArray]:
         slots = self.bank.allocate(len(rows))
         z, R = self.measurement(fx, rows)
-        x0, P0 = initial_state(z, R, self.init_speed_sigma_mps, self.init_omega_sigma_radps)
+        t = self.tuning
+        x0, P0 = initial_state(z, R, t.init_speed_sigma_mps, t.init_omega_sigma_radps)
         self.bank.initiate(slots, x0, P0)
         return slots.astype(np.int64), fx.road[rows].copy()
-
-    def release(self, slot: int) -> None:
-        self.bank.release(np.array([slot]))
 
     def correct(self, r: Round) -> Correction:
         tracks, fx, rows, dt, gate = r.tracks, r.fx, r.rows, r.dt, r.gate
@@ -111,7 +92,7 @@ class PlanarMotion:
                 d[f] = d.get(f, 0.0) + float(m[j])
             probs.append(d)
         proj = self.network.project(pos)
-        near = proj.distance_m <= self.road_snap_m
+        near = proj.distance_m <= self.tuning.road_snap_m
         return Kinematics(
             pos=pos,
             vel=x5[:, [1, 3]],
@@ -120,9 +101,3 @@ class PlanarMotion:
             road=np.where(near, proj.road_idx, -1).astype(np.int64),
             along=np.where(near, proj.along_m, np.nan),
         )
-
-    def export_state(self) -> PartState:
-        return self.bank.export_state()
-
-    def import_state(self, state: PartState) -> None:
-        self.bank.import_state(state)
