@@ -335,7 +335,7 @@ class JournalHead(_Contract):
     v: Literal[1] = 1
     gateway: Identifier
     epoch: EpochMs
-    head: Annotated[int, Strict(), Field(ge=0, lt=2**63)]
+    head: Seq
     ts_ms: EpochMs
 
 
@@ -352,7 +352,7 @@ class JournalPage(_Contract):
     v: Literal[1] = 1
     gateway: Identifier
     epoch: EpochMs
-    head: Annotated[int, Strict(), Field(ge=0, lt=2**63)]
+    head: Seq
     complete: StrictBool
     more: StrictBool
     entries: tuple[OccupancyEntry, ...]
