@@ -41,7 +41,7 @@ import logging
 from collections import Counter
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import replace
-from typing import TypeVar
+from typing import Literal, TypeVar
 
 import orjson
 from sqlalchemy import Engine
@@ -54,7 +54,6 @@ from services.parking.panels import PanelBoard
 from services.parking.settings import ParkingSettings
 from services.parking.state import TOPICS, StateQuery, StateTopic, refused
 from services.parking.store import (
-    AuditRecord,
     OccupancyWrite,
     SensorRecord,
     SpotEvent,
@@ -83,7 +82,14 @@ from shared.contracts import (
     encode,
 )
 from shared.keys import KeySpaceError, SiteKeys, parse_alive, parse_state_query, selector
-from shared.replies import HoldReleased, JournalStats, RefusalCode, SpotAction, encode_items
+from shared.replies import (
+    AuditEntry,
+    HoldReleased,
+    JournalStats,
+    RefusalCode,
+    SpotAction,
+    encode_items,
+)
 from shared.site import Site
 
 __all__ = ["STATE_TOPICS", "ParkingService"]
@@ -426,6 +432,7 @@ class ParkingService:
         if not actor:
             raise refused(RefusalCode.INVALID, "actor is required")
         now = self.clock_ms()
+        result: Literal["changed", "unchanged", "unknown_spot"]
         if spot not in self.book.spot_zones():
             result = "unknown_spot"
             changes: list[SpotChange] = []
@@ -434,7 +441,9 @@ class ParkingService:
                 self.book.close(spot, now) if action == "close" else self.book.reopen(spot, now)
             )
             result = "changed" if changes else "unchanged"
-        record = AuditRecord(now, actor, action, spot, reason, result)
+        record = AuditEntry(
+            ts_ms=now, actor=actor, action=action, target=spot, reason=reason, result=result
+        )
         self.writer.submit(lambda s: record_audit(s, self.site.id, record))
         self.counters[f"operator_{action}_{result}"] += 1
         if result == "unknown_spot":

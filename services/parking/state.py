@@ -16,9 +16,8 @@ from pydantic import BaseModel
 from services.parking.store import audit_records, track_history
 from services.parking.views import panel_state, sensor_item, site_item, spot_item, zone_state
 from services.runtime.bus import QueryRefused
-from shared.contracts import validate
 from shared.keys import KeySpaceError, check_chunk
-from shared.replies import AuditEntry, HistoryPoint, RefusalCode, refusal
+from shared.replies import RefusalCode, refusal
 
 if TYPE_CHECKING:
     from services.parking.service import ParkingService
@@ -118,8 +117,7 @@ async def history(svc: ParkingService, q: StateQuery) -> Sequence[BaseModel]:
     if (written := svc.flush_history(q.now_ms)) is not None:
         with contextlib.suppress(TimeoutError):
             await asyncio.wait_for(asyncio.shield(written), 2.0)
-    points = await svc.read(lambda s: track_history(s, svc.site.id, vehicle, since, until, limit))
-    return [validate(HistoryPoint, vars(p)) for p in points]
+    return await svc.read(lambda s: track_history(s, svc.site.id, vehicle, since, until, limit))
 
 
 @topic("audit")
@@ -128,8 +126,7 @@ async def audit(svc: ParkingService, q: StateQuery) -> Sequence[BaseModel]:
     limit = max(1, min(q.int_param("limit", 500), 10_000))
     with contextlib.suppress(TimeoutError):  # the newest actions are still queued
         await asyncio.wait_for(svc.writer.flush(), 2.0)
-    records = await svc.read(lambda s: audit_records(s, svc.site.id, since_ms=since, limit=limit))
-    return [validate(AuditEntry, vars(r)) for r in records]
+    return await svc.read(lambda s: audit_records(s, svc.site.id, since_ms=since, limit=limit))
 
 
 @topic("site")

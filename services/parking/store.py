@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -34,14 +34,13 @@ from services.parking.models import (
     ZoneRow,
 )
 from services.parking.occupancy import SpotRecord
+from shared.replies import AuditEntry, HistoryPoint
 from shared.site import Site
 
 __all__ = [
-    "AuditRecord",
     "OccupancyWrite",
     "SensorRecord",
     "SpotEvent",
-    "TrackPoint",
     "apply_events",
     "audit_records",
     "load_site",
@@ -342,26 +341,14 @@ def spot_states(session: Session, site_id: str) -> dict[str, tuple[str, int]]:
     }
 
 
-@dataclass(frozen=True)
-class AuditRecord:
-    """One operator action as recorded."""
-
-    ts_ms: int
-    actor: str
-    action: str
-    target: str
-    reason: str
-    result: str
-
-
-def record_audit(session: Session, site_id: str, record: AuditRecord) -> None:
+def record_audit(session: Session, site_id: str, record: AuditEntry) -> None:
     """Append an operator action to the audit trail."""
-    session.add(AuditRow(site_id=site_id, **asdict(record)))
+    session.add(AuditRow(site_id=site_id, **record.model_dump(exclude={"v"})))
 
 
 def audit_records(
     session: Session, site_id: str, *, since_ms: int = 0, limit: int = 500
-) -> list[AuditRecord]:
+) -> list[AuditEntry]:
     """The newest operator actions since ``since_ms``, newest first."""
     rows = session.scalars(
         select(AuditRow)
@@ -369,32 +356,15 @@ def audit_records(
         .order_by(AuditRow.ts_ms.desc(), AuditRow.id.desc())
         .limit(limit)
     )
-    return [AuditRecord(r.ts_ms, r.actor, r.action, r.target, r.reason, r.result) for r in rows]
+    return [AuditEntry.model_validate(r, from_attributes=True) for r in rows]
 
 
-@dataclass(frozen=True)
-class TrackPoint:
-    """A vehicle's estimated position at one time, as kept in the history."""
-
-    vehicle: str
-    ts_ms: int
-    lat: float
-    lon: float
-    x_m: float
-    y_m: float
-    speed_mps: float
-    heading_deg: float
-    radius_m: float
-    status: str
-    road: str | None
-
-
-def write_track_points(session: Session, site_id: str, points: Sequence[TrackPoint]) -> int:
+def write_track_points(session: Session, site_id: str, points: Sequence[HistoryPoint]) -> int:
     """Insert history points (a point already there is skipped); rows written."""
     return _upsert(
         session,
         TrackPointRow,
-        [{"site_id": site_id, **p.__dict__} for p in points],
+        [{"site_id": site_id, **p.model_dump(exclude={"v"})} for p in points],
         ["site_id", "vehicle", "ts_ms"],
         [],
     )
@@ -407,7 +377,7 @@ def track_history(
     since_ms: int,
     until_ms: int,
     limit: int = 10_000,
-) -> list[TrackPoint]:
+) -> list[HistoryPoint]:
     """A vehicle's points in ``[since_ms, until_ms]``, oldest first (at most ``limit``)."""
     rows = session.scalars(
         select(TrackPointRow)
@@ -420,22 +390,7 @@ def track_history(
         .order_by(TrackPointRow.ts_ms)
         .limit(limit)
     )
-    return [
-        TrackPoint(
-            r.vehicle,
-            r.ts_ms,
-            r.lat,
-            r.lon,
-            r.x_m,
-            r.y_m,
-            r.speed_mps,
-            r.heading_deg,
-            r.radius_m,
-            r.status,
-            r.road,
-        )
-        for r in rows
-    ]
+    return [HistoryPoint.model_validate(r, from_attributes=True) for r in rows]
 
 
 def prune_track_points(session: Session, site_id: str, before_ms: int) -> int:

@@ -11,8 +11,8 @@ from collections import Counter
 
 import orjson
 
-from services.parking.store import TrackPoint
 from shared.contracts import ContractError, TrackEstimate, confidence_radius_m, decode
+from shared.replies import HistoryPoint
 
 __all__ = ["VehicleBook"]
 
@@ -26,7 +26,7 @@ class VehicleBook:
         self.max_age_ms = max_age_ms
         self.latest_raw: dict[str, tuple[int, bytes]] = {}  # vehicle -> (ts_ms, estimate)
         self._sampled_ms: dict[str, int] = {}
-        self._history: list[TrackPoint] = []
+        self._history: list[HistoryPoint] = []
 
     def __len__(self) -> int:
         return len(self.latest_raw)
@@ -65,7 +65,7 @@ class VehicleBook:
         if sample:
             self._sampled_ms[vehicle] = ts_ms
             self._history.append(
-                TrackPoint(
+                HistoryPoint(
                     vehicle=est.vehicle,
                     ts_ms=est.ts_ms,
                     lat=est.lat,
@@ -92,7 +92,7 @@ class VehicleBook:
             del self.latest_raw[vehicle]
             return None
 
-    def take_history(self) -> list[TrackPoint]:
+    def take_history(self) -> list[HistoryPoint]:
         """The points sampled since the last take (the caller writes them)."""
         points, self._history = self._history, []
         return points
