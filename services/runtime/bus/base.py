@@ -306,10 +306,30 @@ def intersects(a: str, b: str) -> bool:
 
 
 class _Closing:
-    """``with handle:`` closes the handle on the way out."""
+    """A handle closed once, by ``close()`` or on the way out of ``with handle:``; the
+    bus's ``on_close`` runs then, after what the handle itself does (``_release``)."""
+
+    def __init__(self, on_close: Callable[[], None] | None) -> None:
+        self._on_close = on_close
+        self._closed = False
+
+    @property
+    def closed(self) -> bool:
+        """Whether it is closed."""
+        return self._closed
 
     def close(self) -> None:
-        raise NotImplementedError
+        """Close it (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._release()
+        if self._on_close is not None:
+            on_close, self._on_close = self._on_close, None
+            on_close()
+
+    def _release(self) -> None:
+        """What closing does to the handle itself, before the bus is told."""
 
     def __enter__(self) -> Self:
         return self
@@ -333,19 +353,13 @@ class Subscription(_Closing, Generic[T]):
     ) -> None:
         if maxsize is not None and maxsize < 1:
             raise ValueError(f"queue size must be >= 1, got {maxsize}")
+        super().__init__(on_close)
         self.key_expr = key_expr
         self.maxsize = maxsize
         self.dropped = 0
         self.received = 0
         self._queue: collections.deque[T] = collections.deque()
         self._waiters: collections.deque[asyncio.Future[None]] = collections.deque()
-        self._on_close = on_close
-        self._closed = False
-
-    @property
-    def closed(self) -> bool:
-        """Whether the subscription is closed."""
-        return self._closed
 
     @property
     def pending(self) -> int:
@@ -398,38 +412,21 @@ class Subscription(_Closing, Generic[T]):
         except BusClosed:
             raise StopAsyncIteration from None
 
-    def close(self) -> None:
+    def _release(self) -> None:
         """Stop receiving, discard the queue and end every waiting consumer."""
-        if self._closed:
-            return
-        self._closed = True
         self._queue.clear()
         while self._waiters:
             waiter = self._waiters.popleft()
             if not waiter.done():
                 waiter.set_result(None)
-        if self._on_close is not None:
-            on_close, self._on_close = self._on_close, None
-            on_close()
 
 
 class _Declaration(_Closing):
     """Something declared on a bus until ``close()``."""
 
     def __init__(self, key_expr: str, on_close: Callable[[], None]) -> None:
+        super().__init__(on_close)
         self.key_expr = key_expr
-        self._on_close: Callable[[], None] | None = on_close
-
-    @property
-    def closed(self) -> bool:
-        """Whether it has been withdrawn."""
-        return self._on_close is None
-
-    def close(self) -> None:
-        """Withdraw it (idempotent)."""
-        if self._on_close is not None:
-            on_close, self._on_close = self._on_close, None
-            on_close()
 
 
 class Token(_Declaration):
