@@ -100,14 +100,9 @@ PUBLIC = frozenset(
     summary="Operator login (OAuth2 password flow)",
 )
 async def login(state: StateDep, form: Annotated[OAuth2PasswordRequestForm, Depends()]) -> TokenOut:
-    auth = state.authority
-    if not auth.check_password(form.username, form.password):
+    if not state.authority.check_password(form.username, form.password):
         raise HTTPException(401, "wrong user or password", headers={"WWW-Authenticate": "Bearer"})
-    ttl = state.settings.operator_token_ttl_s
-    token, exp = auth.issue("operator", form.username, ttl)
-    return TokenOut(
-        access_token=token, role="operator", subject=form.username, expires_at_ms=exp * 1000
-    )
+    return _token_out(state, "operator", form.username, state.settings.operator_token_ttl_s)
 
 
 @auth_router.post(
@@ -117,14 +112,17 @@ async def login(state: StateDep, form: Annotated[OAuth2PasswordRequestForm, Depe
     summary="Pair a phone with a vehicle: a driver token for that vehicle only",
 )
 async def pair(state: StateDep, body: PairIn) -> TokenOut:
-    auth = state.authority
-    if not auth.check_pairing(body.vehicle, body.code):
+    if not state.authority.check_pairing(body.vehicle, body.code):
         raise HTTPException(401, "wrong pairing code for this vehicle")
-    ttl = state.settings.driver_token_ttl_s
-    token, exp = auth.issue("driver", body.vehicle, ttl)
-    return TokenOut(
-        access_token=token, role="driver", subject=body.vehicle, expires_at_ms=exp * 1000
-    )
+    return _token_out(state, "driver", body.vehicle, state.settings.driver_token_ttl_s)
+
+
+def _token_out(
+    state: ApiState, role: Literal["operator", "driver"], subject: str, ttl_s: int
+) -> TokenOut:
+    """A token of ``role`` for ``subject``, valid ``ttl_s`` seconds."""
+    token, exp = state.authority.issue(role, subject, ttl_s)
+    return TokenOut(access_token=token, role=role, subject=subject, expires_at_ms=exp * 1000)
 
 
 # --- site, zones, spots, sensors ------------------------------------------------------------
