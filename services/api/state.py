@@ -3,7 +3,7 @@ and everything reads it through ``ApiState``, never attribute by attribute."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, Generic, TypeVar, cast
+from typing import TYPE_CHECKING, Any, Generic, Self, TypeVar, cast, overload
 
 from fastapi import FastAPI
 
@@ -30,7 +30,15 @@ class _Entry(Generic[T]):
     def __set_name__(self, owner: type, name: str) -> None:
         self.name = name
 
-    def __get__(self, state: ApiState, owner: type | None = None) -> T:
+    @overload
+    def __get__(self, state: None, owner: type) -> Self: ...
+
+    @overload
+    def __get__(self, state: ApiState, owner: type | None = None) -> T: ...
+
+    def __get__(self, state: ApiState | None, owner: type | None = None) -> T | Self:
+        if state is None:  # on the class, as a property is
+            return self
         return cast("T", getattr(state._state, self.name))
 
 
