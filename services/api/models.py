@@ -6,7 +6,15 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from shared.contracts import PanelState, Reject, TrackEstimate, ZoneState
+from shared.contracts import (
+    PanelState,
+    Reject,
+    SpotStatus,
+    TrackEstimate,
+    TrendName,
+    ZoneState,
+    ZoneStatusName,
+)
 from shared.ids import Identifier
 
 __all__ = [
@@ -32,10 +40,6 @@ __all__ = [
     "ZoneOut",
 ]
 
-SpotStatus = Literal["free", "occupied", "unknown", "closed"]
-ZoneStatus = Literal["spacesAvailable", "almostFull", "full"]
-Trend = Literal["increasing", "decreasing", "stable"]
-
 
 # fixed-length number arrays, described as arrays of numbers with a length: what every
 # OpenAPI tool reads alike (nested tuples become nested prefixItems, which some do not)
@@ -45,6 +49,12 @@ Triple = Annotated[list[int | float], Field(min_length=3, max_length=3)]
 
 def _examples(*items: dict[str, Any]) -> ConfigDict:
     return ConfigDict(json_schema_extra={"examples": list(items)})
+
+
+def _example_of(contract: type[BaseModel]) -> dict[str, Any]:
+    """The first example of a wire contract, for the API's models that carry or extend it."""
+    example: dict[str, Any] = contract.model_json_schema()["examples"][0]
+    return example
 
 
 class ErrorOut(BaseModel):
@@ -89,8 +99,8 @@ class SiteOut(BaseModel):
     unknown: int
     closed: int
     occupancy: float = Field(description="Occupied share of the spots in service, 0..1")
-    status: ZoneStatus
-    trend: Trend
+    status: ZoneStatusName
+    trend: TrendName
     vehicles: int = Field(description="Vehicles with a live track")
     holds: int = Field(description="Spots held for guided vehicles")
     ts_ms: int
@@ -201,24 +211,8 @@ class VehicleOut(TrackEstimate):
     )
     model_config = _examples(
         {
-            "v": 1,
-            "vehicle": "car-17",
-            "ts_ms": 1765533600123,
-            "lat": 41.5012,
-            "lon": 2.1105,
-            "x_m": 31.2,
-            "y_m": 27.4,
-            "vx_mps": 2.1,
-            "vy_mps": 1.8,
-            "speed_mps": 2.77,
-            "heading_deg": 49.4,
-            "cov_xy_m2": [[1.2, 0.3], [0.3, 1.1]],
+            **_example_of(TrackEstimate),
             "confidence_radius_m": 2.98,
-            "model_probs": {"cv": 0.93, "ct": 0.07},
-            "status": "confirmed",
-            "road": "R1",
-            "along_m": 41.3,
-            "fix_method": "ml",
             "trail": [[1765533599123, 41.50118, 2.11047]],
         }
     )
@@ -349,18 +343,7 @@ class RejectsOut(BaseModel):
             "bad_keys": 0,
             "ignored_keys": 0,
             "by_reason": [{"kind": "rssi", "reason": "unknown_sensor", "count": 7}],
-            "recent": [
-                {
-                    "v": 1,
-                    "kind": "rssi",
-                    "reason": "unknown_sensor",
-                    "detail": "sensor 'S99'",
-                    "source": "obu-17",
-                    "key": "parkwise/uab-campus/field/rssi/obu-17",
-                    "size_bytes": 118,
-                    "gateway_ms": 1765533600200,
-                }
-            ],
+            "recent": [_example_of(Reject)],
         }
     )
 

@@ -44,7 +44,7 @@ from services.api.models import (
 )
 from services.api.state import ApiState
 from services.runtime.clock import wall_ms
-from shared.contracts import ZoneState, confidence_radius_m
+from shared.contracts import SpotStatus, ZoneState, confidence_radius_m
 from shared.ids import ID_MAX_LENGTH, IDENTIFIER_PATTERN
 from shared.replies import SpotItem
 
@@ -100,14 +100,9 @@ PUBLIC = frozenset(
     summary="Operator login (OAuth2 password flow)",
 )
 async def login(state: StateDep, form: Annotated[OAuth2PasswordRequestForm, Depends()]) -> TokenOut:
-    auth = state.authority
-    if not auth.check_password(form.username, form.password):
+    if not state.authority.check_password(form.username, form.password):
         raise HTTPException(401, "wrong user or password", headers={"WWW-Authenticate": "Bearer"})
-    ttl = state.settings.operator_token_ttl_s
-    token, exp = auth.issue("operator", form.username, ttl)
-    return TokenOut(
-        access_token=token, role="operator", subject=form.username, expires_at_ms=exp * 1000
-    )
+    return _token_out(state, "operator", form.username, state.settings.operator_token_ttl_s)
 
 
 @auth_router.post(
@@ -117,14 +112,17 @@ async def login(state: StateDep, form: Annotated[OAuth2PasswordRequestForm, Depe
     summary="Pair a phone with a vehicle: a driver token for that vehicle only",
 )
 async def pair(state: StateDep, body: PairIn) -> TokenOut:
-    auth = state.authority
-    if not auth.check_pairing(body.vehicle, body.code):
+    if not state.authority.check_pairing(body.vehicle, body.code):
         raise HTTPException(401, "wrong pairing code for this vehicle")
-    ttl = state.settings.driver_token_ttl_s
-    token, exp = auth.issue("driver", body.vehicle, ttl)
-    return TokenOut(
-        access_token=token, role="driver", subject=body.vehicle, expires_at_ms=exp * 1000
-    )
+    return _token_out(state, "driver", body.vehicle, state.settings.driver_token_ttl_s)
+
+
+def _token_out(
+    state: ApiState, role: Literal["operator", "driver"], subject: str, ttl_s: int
+) -> TokenOut:
+    """A token of ``role`` for ``subject``, valid ``ttl_s`` seconds."""
+    token, exp = state.authority.issue(role, subject, ttl_s)
+    return TokenOut(access_token=token, role=role, subject=subject, expires_at_ms=exp * 1000)
 
 
 # --- site, zones, spots, sensors ------------------------------------------------------------
@@ -206,14 +204,8 @@ async def zone_detail(
 
 def _spot_out(state: ApiState, item: SpotItem) -> SpotOut:
     sensor = state.sensor_of_spot[item.spot]
-    return SpotOut(
-        spot=item.spot,
-        zone=item.zone,
-        sensor=sensor.id,
-        status=item.status,
-        ts_ms=item.ts_ms,
-        lat=sensor.lat,
-        lon=sensor.lon,
+    return SpotOut.model_validate(
+        {**item.model_dump(), "sensor": sensor.id, "lat": sensor.lat, "lon": sensor.lon}
     )
 
 
@@ -236,7 +228,7 @@ async def spots(
     zone: Annotated[
         str | None, Query(pattern=IDENTIFIER_PATTERN, min_length=1, max_length=ID_MAX_LENGTH)
     ] = None,
-    status: Literal["free", "occupied", "unknown", "closed"] | None = None,
+    status: SpotStatus | None = None,
     bbox: Annotated[
         str | None,
         Query(
@@ -383,18 +375,7 @@ async def vehicle_history(
 )
 async def guidance(parking: ParkingDep, vehicle: Id, _: VehicleReader) -> GuidanceOut:
     g = await parking.guide(vehicle)
-    return GuidanceOut(
-        vehicle=g.vehicle,
-        spot=g.spot,
-        zone=g.zone,
-        spot_lat=g.spot_lat,
-        spot_lon=g.spot_lon,
-        distance_m=g.distance_m,
-        eta_s=g.eta_s,
-        route=[list(p) for p in g.route_latlon],
-        roads=list(g.roads),
-        hold_expires_ms=g.hold_expires_ms,
-    )
+    return GuidanceOut.model_validate({**g.model_dump(), "route": g.route_latlon})
 
 
 @api_router.delete(
