@@ -117,6 +117,38 @@ def test_publications_arrive_in_order_with_their_keys(open_pair: OpenPair) -> No
     run(body())
 
 
+def test_a_subscriber_watch_follows_the_subscribers_of_other_sessions(
+    open_pair: OpenPair,
+) -> None:
+    async def until(predicate: Callable[[], bool]) -> bool:
+        deadline = asyncio.get_running_loop().time() + WAIT_S
+        while not predicate():
+            if asyncio.get_running_loop().time() > deadline:
+                return False
+            await asyncio.sleep(0.02)
+        return True
+
+    async def body() -> None:
+        async with open_pair() as (a, b):
+            watch = a.watch_subscribers("w/track/*")
+            own = a.subscribe("w/track/**")  # a's own subscriber does not count
+            elsewhere = b.subscribe("w/other/**")
+            await asyncio.sleep(0.3)
+            assert not watch.matching
+            one = b.subscribe("w/track/v1")
+            assert await until(lambda: watch.matching)
+            one.close()
+            assert await until(lambda: not watch.matching)
+            wide = b.subscribe("w/**")
+            assert await until(lambda: watch.matching)
+            watch.close()
+            assert not watch.matching and watch.closed
+            for sub in (own, elsewhere, wide):
+                sub.close()
+
+    run(body())
+
+
 KEYS = ["p/a/x", "p/b/x", "p/a/b/x", "p/a", "p/ab/x", "q/a/x", "p/a/x/y"]
 
 

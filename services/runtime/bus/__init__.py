@@ -22,6 +22,7 @@ from .base import (
     QueryTimeout,
     Reply,
     Sample,
+    SubscriberWatch,
     Subscription,
     Token,
 )
@@ -47,6 +48,7 @@ __all__ = [
     "Queryable",
     "Reply",
     "Sample",
+    "SubscriberWatch",
     "Subscription",
     "Token",
 ]

@@ -82,6 +82,7 @@ __all__ = [
     "Queryable",
     "Reply",
     "Sample",
+    "SubscriberWatch",
     "Subscription",
     "Token",
     "answer",
@@ -95,7 +96,7 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 T = TypeVar("T")
-D = TypeVar("D", "Token", "Queryable")
+D = TypeVar("D", "Token", "Queryable", "SubscriberWatch")
 
 
 # --- errors -----------------------------------------------------------------------------
@@ -437,6 +438,24 @@ class Queryable(_Declaration):
     """A declared queryable: answers queries until closed."""
 
 
+class SubscriberWatch(_Declaration):
+    """Whether any subscriber elsewhere matches a key expression, until closed: a
+    publisher asks ``matching`` before it builds messages nobody would receive."""
+
+    def __init__(self, key_expr: str, on_close: Callable[[], None]) -> None:
+        super().__init__(key_expr, on_close)
+        self._matching: Callable[[], bool] = lambda: False
+
+    def follow(self, matching: Callable[[], bool]) -> None:
+        """For the bus implementations: where ``matching`` is read."""
+        self._matching = matching
+
+    @property
+    def matching(self) -> bool:
+        """Some subscriber (of another session) matches now; False once closed."""
+        return not self.closed and self._matching()
+
+
 # --- selectors ---------------------------------------------------------------------------
 
 
@@ -498,6 +517,10 @@ class Bus(Protocol):
         """Wait until some subscriber matches ``key``; False on timeout."""
         ...
 
+    def watch_subscribers(self, key_expr: str) -> SubscriberWatch:
+        """Follow whether any subscriber of another session matches ``key_expr``."""
+        ...
+
     async def wait_for_queryables(self, key_expr: str, *, timeout_s: float) -> bool:
         """Wait until some queryable matches ``key_expr``; False on timeout."""
         ...
@@ -535,7 +558,7 @@ class BaseBus(ABC):
         self.query_timeout_s = query_timeout_s
         self._closed = False
         self._subs: set[Subscription[Any]] = set()
-        self._declarations: set[Token | Queryable] = set()
+        self._declarations: set[Token | Queryable | SubscriberWatch] = set()
         self._tasks: set[asyncio.Task[Any]] = set()
 
     @property
@@ -595,6 +618,12 @@ class BaseBus(ABC):
         self._check_open()
         check_key(key)
         return await self._wait_for_subscribers(key, timeout_s)
+
+    def watch_subscribers(self, key_expr: str) -> SubscriberWatch:
+        """Follow whether any subscriber of another session matches ``key_expr``."""
+        self._check_open()
+        check_key_expr(key_expr)
+        return self._watch_subscribers(key_expr)
 
     async def wait_for_queryables(self, key_expr: str, *, timeout_s: float) -> bool:
         """Wait until some queryable matches ``key_expr``; False on timeout."""
@@ -676,6 +705,10 @@ class BaseBus(ABC):
     @abstractmethod
     async def _wait_for_subscribers(self, key: str, timeout_s: float) -> bool:
         """Whether a subscriber matching ``key`` became known within ``timeout_s``."""
+
+    @abstractmethod
+    def _watch_subscribers(self, key_expr: str) -> SubscriberWatch:
+        """The watch of ``watch_subscribers``."""
 
     @abstractmethod
     async def _wait_for_queryables(self, key_expr: str, timeout_s: float) -> bool:

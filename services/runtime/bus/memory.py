@@ -34,6 +34,7 @@ from .base import (
     QueryHandler,
     Reply,
     Sample,
+    SubscriberWatch,
     Subscription,
     Token,
     answer,
@@ -194,6 +195,19 @@ class MemoryBus(BaseBus):
             ),
             timeout_s,
         )
+
+    def _watch_subscribers(self, key_expr: str) -> SubscriberWatch:
+        """Any subscription of another bus on the network that intersects ``key_expr``."""
+
+        def matching() -> bool:
+            return any(
+                s.owner is not self and intersects(s.subscription.key_expr, key_expr)
+                for s in self.network._subs
+            )
+
+        watch = self._declaration(SubscriberWatch, key_expr, lambda: None)
+        watch.follow(matching)
+        return watch
 
     async def _wait_for_queryables(self, key_expr: str, timeout_s: float) -> bool:
         """Any queryable of any bus on the network."""

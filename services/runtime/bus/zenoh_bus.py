@@ -73,6 +73,7 @@ from .base import (
     QueryHandler,
     Reply,
     Sample,
+    SubscriberWatch,
     Subscription,
     Token,
     answer,
@@ -447,6 +448,21 @@ class ZenohBus(BaseBus):
         """Whether the router (or a peer) came to know a subscriber matching ``key``."""
         publisher = self._publisher(key, True)
         return await poll_until(lambda: bool(publisher.matching_status.matching), timeout_s)
+
+    def _watch_subscribers(self, key_expr: str) -> SubscriberWatch:
+        """A publisher declared on ``key_expr`` for its matching status only (nothing is
+        put on it): Zenoh tells whether a subscriber of another session matches."""
+        try:
+            publisher = self._session.declare_publisher(
+                key_expr, allowed_destination=zenoh.Locality.REMOTE
+            )
+        except zenoh.ZError as exc:
+            raise BusError(f"cannot declare a publisher on {key_expr!r}: {exc}") from exc
+        watch = self._declaration(
+            SubscriberWatch, key_expr, lambda: self._undeclare(publisher, "publisher")
+        )
+        watch.follow(lambda: bool(publisher.matching_status.matching))
+        return watch
 
     async def _wait_for_queryables(self, key_expr: str, timeout_s: float) -> bool:
         """Whether a queryable matching ``key_expr`` came to be known to this session."""
