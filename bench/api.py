@@ -36,6 +36,7 @@ from rich.table import Table
 from services.launcher import Platform, ServiceSpec
 from services.runtime.bus import BusSettings
 from services.runtime.bus.zenoh_bus import ZenohBus
+from shared.contracts import track_frame_bytes
 from shared.keys import SiteKeys
 from shared.site import Site, load_site
 
@@ -122,6 +123,11 @@ def bench_platform(
             platform.stop()
 
 
+def _frame(estimate: bytes) -> bytes:
+    """One estimate as the frame a tracking shard would publish."""
+    return track_frame_bytes(0, _now_ms(), [estimate])
+
+
 def _now_ms() -> int:
     return time.time_ns() // 1_000_000
 
@@ -201,7 +207,7 @@ async def _bench(
                 t = _now_ms()
                 for v in names:
                     x, y = pos[v]
-                    await bus.publish(keys.track(v), seed_estimate(site, v, t, x, y))
+                    await bus.publish(keys.track_frame(0), _frame(seed_estimate(site, v, t, x, y)))
                     await asyncio.sleep(1.0 / n_vehicles)
 
         stop = asyncio.Event()
@@ -347,7 +353,7 @@ async def _fan_out(
     period = 1.0 / rate_hz
     next_at = time.monotonic()
     while time.monotonic() < t_end:
-        await bus.publish(keys.track(probe), seed_estimate(site, probe, _now_ms(), x, y))
+        await bus.publish(keys.track_frame(0), _frame(seed_estimate(site, probe, _now_ms(), x, y)))
         published += 1
         next_at += period
         await asyncio.sleep(max(0.0, next_at - time.monotonic()))

@@ -8,7 +8,9 @@ Every key lives under ``parkwise/<site>/``::
     occupancy/<sensor>                an accepted occupancy report (OccupancyEntry)
     journal/<gateway>                 a gateway's journal head (JournalHead heartbeat)
     reject/<source>/<reason>          a refused field message; source is rssi or occupancy
-    track/<vehicle>                   TrackEstimate
+    tracks/shard-<k>                  TrackFrame: the estimates of one tracking shard's tick
+    track/<vehicle>                   TrackEstimate, one vehicle's (published while someone
+                                      outside the platform subscribes to it)
     spot/<spot>                       spot state
     zone/<zone>                       zone state (counts, status, trend)
     panel/<panel>                     what a guidance panel shows
@@ -215,6 +217,14 @@ class SiteKeys:
     def tracks(self) -> str:
         """Every vehicle's estimates."""
         return self._key("track", "*")
+
+    def track_frame(self, shard: int) -> str:
+        """Where a tracking shard publishes the frame of estimates of each tick."""
+        return self._key("tracks", f"shard-{int(shard)}")
+
+    def track_frames(self) -> str:
+        """Every tracking shard's frames of estimates."""
+        return self._key("tracks", "*")
 
     def sim_truth(self, vehicle: str) -> str:
         """Where a simulated feed publishes a vehicle's ground truth (tests, dashboard)."""

@@ -30,6 +30,7 @@ import orjson
 from services.api.hub import Hub
 from services.api.metrics import ApiMetrics
 from services.runtime.bus import Bus, LivelinessEvent, Sample, Subscription
+from shared.contracts import frame_items
 from shared.keys import SiteKeys
 
 __all__ = ["LiveState", "VehicleEntry"]
@@ -81,7 +82,7 @@ class LiveState:
     def start(self) -> None:
         k = self.keys
         plan = [
-            ("track", k.tracks(), self._on_track),
+            ("track", k.track_frames(), self._on_track_frame),
             ("spot", k.spots(), self._on_spot),
             ("zone", k.zones(), self._on_zone),
             ("panel", k.panels(), self._on_panel),
@@ -163,11 +164,26 @@ class LiveState:
     def frame(kind: str, payload: bytes) -> str:
         return '{"type":"' + kind + '","data":' + payload.decode() + "}"
 
-    def _on_track(self, key: str, payload: bytes, data: dict[str, object]) -> None:
-        vehicle = key.rsplit("/", 1)[1]
+    def _on_track_frame(self, key: str, payload: bytes, data: dict[str, object]) -> None:
+        """A tracking shard's frame: each estimate taken on its own (a bad one counted)."""
+        items = frame_items(payload, "estimates")
+        parsed = data["estimates"]
+        if not isinstance(parsed, list) or len(parsed) != len(items):
+            raise ValueError("a track frame's estimates must be a list")
+        bad = self._bad["track"]
+        for item, est in zip(items, parsed, strict=True):
+            try:
+                if not isinstance(est, dict):
+                    raise TypeError("an estimate must be an object")
+                self._on_track(item, est)
+            except (KeyError, TypeError, ValueError):
+                bad.inc()
+
+    def _on_track(self, payload: bytes, data: dict[str, object]) -> None:
+        vehicle = data["vehicle"]
         ts = data["ts_ms"]
-        if not isinstance(ts, int) or data.get("vehicle") != vehicle:
-            raise ValueError("track payload does not match its key")
+        if not isinstance(ts, int) or not isinstance(vehicle, str):
+            raise ValueError("an estimate needs its vehicle and ts_ms")
         entry = self.vehicles.get(vehicle)
         now = time.monotonic()
         if entry is None:

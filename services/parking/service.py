@@ -80,6 +80,7 @@ from shared.contracts import (
     TrackEstimate,
     decode,
     encode,
+    frame_items,
 )
 from shared.keys import KeySpaceError, SiteKeys, parse_alive, parse_state_query, selector
 from shared.replies import (
@@ -363,9 +364,16 @@ class ParkingService:
 
     # -- guidance ----------------------------------------------------------------------------
 
-    def on_track(self, payload: bytes) -> None:
-        """Keep a vehicle's latest estimate (parsed in full only when it is used)."""
-        self.vehicles.offer(payload)
+    def on_track_frame(self, payload: bytes) -> None:
+        """Keep each vehicle's latest estimate of a tracking shard's frame (each parsed in
+        full only when it is used; a bad one is counted and skipped alone)."""
+        try:
+            items = frame_items(payload, "estimates")
+        except ContractError as exc:
+            self.counters[f"bad_track_frame_{exc.reason}"] += 1
+            return
+        for item in items:
+            self.vehicles.offer(item)
 
     def latest(self, vehicle: str) -> TrackEstimate | None:
         """A vehicle's latest estimate, validated; None if none (or it does not validate)."""
@@ -488,7 +496,7 @@ class ParkingService:
         changes = self.bus.subscribe(self.keys.occupancy_changes(), queue_size=100_000)
         heads = self.bus.subscribe(self.keys.journal_heads(), queue_size=10_000)
         gateways = self.bus.watch_liveliness(self.keys.alive_watch("gateway"))
-        tracks = self.bus.subscribe(self.keys.tracks(), queue_size=65536)
+        tracks = self.bus.subscribe(self.keys.track_frames(), queue_size=4096)
         qs = [
             self.bus.declare_queryable(self.keys.guidance(), self.on_guidance),
             self.bus.declare_queryable(self.keys.operator(), self.on_operator),
@@ -544,7 +552,7 @@ class ParkingService:
         async def consume_tracks() -> None:
             sample: Sample
             async for sample in tracks:
-                self.on_track(bytes(sample.payload))
+                self.on_track_frame(bytes(sample.payload))
 
         tasks = [
             asyncio.create_task(job())

@@ -4,8 +4,10 @@ It wants the shards ``shards`` (of ``n_shards``) and owns each one it wins throu
 liveliness (``services.tracking.ownership``): at most one instance tracks a shard, and the
 others stand by. An owner subscribes to ``.../meas/<shard>/*``, gathers the measurements
 that arrive within one tick (``tick_ms``, 20-50 ms, on a fixed grid of ticks) into one batch
-for the batched engine, and publishes one ``TrackEstimate`` per update on
-``.../track/<vehicle>``. Once a second it marks silent tracks coasting, publishes their
+for the batched engine, and publishes the tick's estimates as one ``TrackFrame`` on
+``.../tracks/shard-<k>``; while a subscriber outside the platform follows
+``.../track/<vehicle>`` keys (the bus's subscriber watch tells), each estimate also goes on
+its vehicle's key. Once a second it marks silent tracks coasting, publishes their
 predicted estimates, and deletes tracks silent past the deletion time. It declares the
 owner token ``.../alive/tracking/shard-<k>`` of each shard it owns, so that its ownership
 is visible to everyone on the bus. A malformed measurement is counted and skipped (the
@@ -39,7 +41,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from services.runtime.bus import Bus, LivelinessEvent, Query, Sample, Subscription, Token
+from services.runtime.bus import (
+    Bus,
+    LivelinessEvent,
+    Query,
+    Sample,
+    SubscriberWatch,
+    Subscription,
+    Token,
+)
 from services.runtime.clock import wall_ms
 from services.tracking.ownership import Candidate, Claim
 from services.tracking.settings import TrackingSettings
@@ -51,7 +61,14 @@ from services.tracking.snapshot import (
     write_snapshot,
 )
 from services.tracking.tracker import Tracker, TrackerConfig
-from shared.contracts import ContractError, RssiReport, decode, encode
+from shared.contracts import (
+    ContractError,
+    RssiReport,
+    TrackEstimate,
+    decode,
+    encode,
+    track_frame_bytes,
+)
 from shared.keys import KeySpaceError, SiteKeys, parse_candidate
 from shared.site import Site
 
@@ -116,6 +133,7 @@ class TrackingService:
         self._shards: dict[int, _Shard] = {}
         self._events: asyncio.Queue[tuple[EventKind, int, Any]] = asyncio.Queue()
         self._tasks: list[asyncio.Task[None]] = []
+        self._vehicle_watch: SubscriberWatch | None = None
         self._closing: list[Subscription[Any] | Token] = []
 
     # -- tracking ------------------------------------------------------------------------
@@ -129,32 +147,45 @@ class TrackingService:
                 self.counters[f"bad_measurement_{exc.reason}"] += 1
         return reports
 
-    async def _apply(self, tracker: Tracker, reports: Sequence[RssiReport]) -> int:
+    async def _apply(self, shard: int, tracker: Tracker, reports: Sequence[RssiReport]) -> int:
         if not reports:
             return 0
         estimates = tracker.step(reports, self.clock_ms())
-        for est in estimates:
-            await self.bus.publish(self.keys.track(est.vehicle), encode(est))
+        await self._publish_estimates(shard, estimates)
         self.counters["measurements"] += len(reports)
         self.counters["estimates"] += len(estimates)
         return len(estimates)
+
+    async def _publish_estimates(self, shard: int, estimates: Sequence[TrackEstimate]) -> None:
+        """One frame of the estimates on the shard's key; each on its vehicle's key too
+        while a subscriber outside the platform follows vehicles there."""
+        if not estimates:
+            return
+        encoded = [encode(est) for est in estimates]
+        frame = track_frame_bytes(shard, self.clock_ms(), encoded)
+        await self.bus.publish(self.keys.track_frame(shard), frame)
+        self.counters["frames"] += 1
+        if self._vehicle_watch is not None and self._vehicle_watch.matching:
+            for est, payload in zip(estimates, encoded, strict=True):
+                await self.bus.publish(self.keys.track(est.vehicle), payload)
+            self.counters["vehicle_key_estimates"] += len(estimates)
 
     async def step(self, shard: int, samples: Sequence[Sample]) -> int:
         """Apply one tick's measurements of an owned shard; returns the estimates published."""
         tracker = self._shards[shard].tracker
         if tracker is None:
             raise RuntimeError(f"shard {shard} is not owned")
-        return await self._apply(tracker, self._decode(samples))
+        return await self._apply(shard, tracker, self._decode(samples))
 
     async def housekeeping(self, now_ms: int) -> None:
         """Coast and delete silent tracks; publish the coasting predictions."""
-        for sh in self._shards.values():
+        for k, sh in self._shards.items():
             if sh.tracker is None:
                 continue
             sh.tracker.tick(now_ms)
-            for est in sh.tracker.coast(now_ms):
-                await self.bus.publish(self.keys.track(est.vehicle), encode(est))
-                self.counters["coasting_estimates"] += 1
+            coasting = sh.tracker.coast(now_ms)
+            await self._publish_estimates(k, coasting)
+            self.counters["coasting_estimates"] += len(coasting)
 
     # -- snapshots -----------------------------------------------------------------------
 
@@ -255,7 +286,7 @@ class TrackingService:
                 "took_ms": self.clock_ms() - now,
             },
         )
-        await self._apply(tracker, replay)
+        await self._apply(sh.index, tracker, replay)
         await self.publish_snapshot(sh, self.clock_ms())
 
     async def _step_down(self, sh: _Shard) -> None:
@@ -418,7 +449,7 @@ class TrackingService:
                 await self._step_down(sh)
             if sh.tracker is not None:
                 samples, sh.batch = sh.batch, []
-                await self._apply(sh.tracker, self._decode(samples))
+                await self._apply(sh.index, sh.tracker, self._decode(samples))
                 if sh.published_ms is None or now - sh.published_ms >= self.snapshot_ms:
                     await self.publish_snapshot(sh, now)
             else:
@@ -431,6 +462,7 @@ class TrackingService:
     async def run(self) -> None:
         """Serve until cancelled."""
         self._shards = {k: self._declare(k) for k in self.shards}
+        self._vehicle_watch = self.bus.watch_subscribers(self.keys.tracks())
         stats = self.bus.declare_queryable(
             self.keys.state("tracking", self.instance), self.on_stats
         )
@@ -455,4 +487,5 @@ class TrackingService:
                     sh.owner_token.close()
             for handle in self._closing:
                 handle.close()
+            self._vehicle_watch.close()
             stats.close()

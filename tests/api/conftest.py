@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import time
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,12 +23,14 @@ from services.api.settings import ApiSettings
 from services.parking.service import ParkingService
 from services.parking.store import make_engine, migrate
 from services.runtime.bus import MemoryBus, MemoryNetwork
+from shared.contracts import track_frame_bytes
 from shared.keys import SiteKeys
 from shared.site import load_site
 
 ROOT = Path(__file__).resolve().parents[2]
 SITE = load_site(ROOT / "deploy" / "sites" / "uab-campus.geojson")
 KEYS = SiteKeys(SITE.id)
+TRACKS = KEYS.track_frame(0)
 PASSWORD = "correct horse battery staple"
 PANEL_KEY = "panel-key-P1-0123456789"
 HASH = PasswordHasher().hash(PASSWORD)
@@ -114,6 +117,11 @@ def occupancy(sensor: str, seq: int, occupied: bool, ts_ms: int, battery: float 
             "battery_v": battery,
         }
     )
+
+
+def frame_of(*estimates: bytes) -> bytes:
+    """Estimates as the frame tracking shard 0 publishes on ``TRACKS``."""
+    return track_frame_bytes(0, int(time.time() * 1000), estimates)
 
 
 def estimate(vehicle: str, ts_ms: int, x: float, y: float) -> bytes:

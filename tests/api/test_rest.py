@@ -8,7 +8,16 @@ from pathlib import Path
 
 import pytest
 
-from tests.api.conftest import KEYS, PASSWORD, SITE, estimate, occupancy, stack
+from tests.api.conftest import (
+    KEYS,
+    PASSWORD,
+    SITE,
+    TRACKS,
+    estimate,
+    frame_of,
+    occupancy,
+    stack,
+)
 
 pytestmark = pytest.mark.anyio
 
@@ -101,7 +110,7 @@ async def test_vehicles_history_guidance_and_release(tmp_path: Path) -> None:
         now = _now()
         for k in range(6):
             await s.field.publish(
-                KEYS.track("car-1"), estimate("car-1", now - 6000 + 1000 * k, 1.0 + k, 1.0 + k)
+                TRACKS, frame_of(estimate("car-1", now - 6000 + 1000 * k, 1.0 + k, 1.0 + k))
             )
         await asyncio.sleep(0.05)
         v = (await c.get("/api/v1/vehicles/car-1", headers=op)).json()
@@ -131,11 +140,11 @@ async def test_vehicles_history_guidance_and_release(tmp_path: Path) -> None:
         assert g1["spot"] in {"A03", "A07"} and g1["hold_expires_ms"] > now
         assert g1["distance_m"] > 0 and len(g1["route"]) >= 2
         # a second vehicle is sent elsewhere: the first spot is held
-        await s.field.publish(KEYS.track("car-2"), estimate("car-2", now, 2.0, 2.0))
+        await s.field.publish(TRACKS, frame_of(estimate("car-2", now, 2.0, 2.0)))
         await asyncio.sleep(0.02)
         g2 = (await c.post("/api/v1/vehicles/car-2/guidance", headers=op)).json()
         assert g2["spot"] != g1["spot"]
-        await s.field.publish(KEYS.track("car-3"), estimate("car-3", now, 2.0, 2.0))
+        await s.field.publish(TRACKS, frame_of(estimate("car-3", now, 2.0, 2.0)))
         await asyncio.sleep(0.02)
         none = await c.post("/api/v1/vehicles/car-3/guidance", headers=op)
         assert none.status_code == 409 and none.json()["detail"] == "no free spot"

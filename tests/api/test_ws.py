@@ -17,7 +17,17 @@ from websockets.asyncio.client import ClientConnection
 from websockets.asyncio.client import connect as ws_connect
 from websockets.exceptions import ConnectionClosed
 
-from tests.api.conftest import KEYS, PANEL_KEY, SITE, Stack, estimate, occupancy, stack
+from tests.api.conftest import (
+    KEYS,
+    PANEL_KEY,
+    SITE,
+    TRACKS,
+    Stack,
+    estimate,
+    frame_of,
+    occupancy,
+    stack,
+)
 
 pytestmark = pytest.mark.anyio
 
@@ -83,7 +93,7 @@ async def test_operator_subscribes_and_gets_typed_frames_and_heartbeats(tmp_path
             snap = await frames_until(ws, lambda f: f["type"] == "panel")
             assert snap[0] == {"type": "subscribed", "data": {"topic": "all"}}
             assert {f["data"]["zone"] for f in snap if f["type"] == "zone"} == {"Z1", "Z2"}
-            await s.field.publish(KEYS.track("car-9"), estimate("car-9", _now(), 3.0, 4.0))
+            await s.field.publish(TRACKS, frame_of(estimate("car-9", _now(), 3.0, 4.0)))
             (track,) = [f for f in await frames_until(ws, lambda f: f["type"] == "track")]
             assert track["data"]["vehicle"] == "car-9" and track["data"]["x_m"] == 3.0
             await s.field.publish(KEYS.occupancy_report("S01"), occupancy("S01", 2, True, _now()))
@@ -110,7 +120,7 @@ async def test_operator_subscribes_and_gets_typed_frames_and_heartbeats(tmp_path
 async def test_driver_gets_only_its_vehicle_and_panel_only_its_panel(tmp_path: Path) -> None:
     async with served(tmp_path) as (s, url):
         now = _now()
-        await s.field.publish(KEYS.track("car-1"), estimate("car-1", now - 10, 1.0, 1.0))
+        await s.field.publish(TRACKS, frame_of(estimate("car-1", now - 10, 1.0, 1.0)))
         driver = s.token_of(s.driver("car-1"))
         async with (
             connect(f"{url}?token={driver}") as d,
@@ -119,8 +129,8 @@ async def test_driver_gets_only_its_vehicle_and_panel_only_its_panel(tmp_path: P
             first = await frames_until(d, lambda f: f["type"] == "track")
             assert [f["type"] for f in first] == ["hello", "subscribed", "track"]  # snapshot
             await frames_until(p, lambda f: f["type"] == "panel")  # its snapshot
-            await s.field.publish(KEYS.track("car-2"), estimate("car-2", now, 5.0, 5.0))
-            await s.field.publish(KEYS.track("car-1"), estimate("car-1", now, 2.0, 2.0))
+            await s.field.publish(TRACKS, frame_of(estimate("car-2", now, 5.0, 5.0)))
+            await s.field.publish(TRACKS, frame_of(estimate("car-1", now, 2.0, 2.0)))
             nxt = await frames_until(d, lambda f: f["type"] == "track")
             assert [f["data"]["vehicle"] for f in nxt if f["type"] == "track"] == ["car-1"]
             await d.send(
@@ -187,7 +197,7 @@ async def test_a_slow_client_loses_its_oldest_frames_and_stalls_no_one(tmp_path:
             for k in range(n):
                 pad += 1e-3
                 await s.field.publish(
-                    KEYS.track(f"car-{k % 50}"), estimate(f"car-{k % 50}", now + k, pad, 1.0)
+                    TRACKS, frame_of(estimate(f"car-{k % 50}", now + k, pad, 1.0))
                 )
                 if k % 25 == 24:
                     await asyncio.sleep(0.002)

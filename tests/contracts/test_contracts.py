@@ -27,6 +27,7 @@ CONTRACTS = [
     RssiReport,
     OccupancyReport,
     TrackEstimate,
+    contracts.TrackFrame,
     GroundTruth,
     Reject,
     contracts.SpotState,
@@ -205,3 +206,52 @@ def test_tracking_stats_take_numeric_counters_only() -> None:
     assert stats.model_dump()["estimates"] == 7
     with pytest.raises(Exception, match="estimates"):
         replies.TrackingStats.model_validate({**base, "estimates": "seven"})
+
+
+# -- frames -------------------------------------------------------------------------------
+
+EXAMPLE_ESTIMATE = TrackEstimate.model_validate(TrackEstimate.model_json_schema()["examples"][0])
+
+
+def test_a_track_frame_joins_encoded_estimates_into_its_contract() -> None:
+    one, two = encode(EXAMPLE_ESTIMATE), encode(EXAMPLE_ESTIMATE.model_copy(update={"x_m": 1.0}))
+    payload = contracts.track_frame_bytes(3, 1765533600140, [one, two])
+    frame = decode(contracts.TrackFrame, payload)
+    assert (frame.v, frame.shard, frame.ts_ms) == (1, 3, 1765533600140)
+    assert [e.x_m for e in frame.estimates] == [31.2, 1.0]
+    assert contracts.frame_items(payload, "estimates") == [one, two]
+    empty = contracts.track_frame_bytes(0, 0, [])
+    assert decode(contracts.TrackFrame, empty).estimates == ()
+
+
+@pytest.mark.parametrize(
+    ("payload", "reason"),
+    [
+        (b'{"v": 1, "estimates": [', "malformed_json"),
+        (b"[]", "schema"),
+        (b'{"v": 2, "estimates": []}', "schema"),
+        (b'{"v": 1}', "schema"),
+        (b'{"v": 1, "estimates": {}}', "schema"),
+        (b'{"v": true, "estimates": []}', "schema"),
+    ],
+)
+def test_a_payload_that_is_not_a_frame_is_refused_with_a_reason(
+    payload: bytes, reason: str
+) -> None:
+    with pytest.raises(ContractError) as info:
+        contracts.frame_items(payload, "estimates")
+    assert info.value.reason == reason
+
+
+def test_a_frame_hands_over_its_items_undecoded_so_each_is_checked_alone() -> None:
+    good = encode(EXAMPLE_ESTIMATE)
+    payload = b'{"v": 1, "shard": 0, "estimates": [' + good + b', 7, {"vehicle": ""}]}'
+    items = contracts.frame_items(payload, "estimates")
+    assert items[0] == good and items[1:] == [b"7", b'{"vehicle": ""}']
+    assert decode(TrackEstimate, items[0]) == EXAMPLE_ESTIMATE
+    for bad in items[1:]:
+        with pytest.raises(ContractError):
+            decode(TrackEstimate, bad)
+    many = b'{"v": 1, "estimates": [' + b",".join([b"1"] * 11) + b"]}"
+    with pytest.raises(ContractError, match="11 items > 10"):
+        contracts.frame_items(many, "estimates", max_items=10)

@@ -16,7 +16,14 @@ from services.parking.models import OccupancyEventRow, SpotRow
 from services.parking.service import ParkingService
 from services.parking.settings import ParkingSettings
 from services.runtime.bus import MemoryBus, MemoryNetwork
-from shared.contracts import GuidanceAnswer, PanelState, SpotState, ZoneState, decode
+from shared.contracts import (
+    GuidanceAnswer,
+    PanelState,
+    SpotState,
+    ZoneState,
+    decode,
+    track_frame_bytes,
+)
 from shared.keys import SiteKeys, selector
 from shared.replies import Refusal, RefusalCode
 from shared.site import load_site
@@ -211,7 +218,10 @@ def test_operator_actions_state_topics_and_history(engine: Engine) -> None:
         assert (await client.query(keys.state("zones", "Z9")))[0].error
         # tracks: the latest kept per vehicle, a point every 2 s kept in the history
         for k in range(10):
-            await gw.publish(keys.track("car-1"), _est("car-1", NOW + 1000 * k, float(k)))
+            await gw.publish(
+                keys.track_frame(0),
+                track_frame_bytes(0, NOW, [_est("car-1", NOW + 1000 * k, float(k))]),
+            )
         await asyncio.sleep(0.05)
         (latest,) = await state("vehicles", "car-1")
         assert latest["ts_ms"] == NOW + 9000
@@ -221,6 +231,14 @@ def test_operator_actions_state_topics_and_history(engine: Engine) -> None:
         window = await state("history", vehicle="car-1", since_ms=NOW + 3000, until_ms=NOW + 6000)
         assert [p["ts_ms"] for p in window] == [NOW + 4000, NOW + 6000]
         assert await state("vehicles", "car-404") == []
+        # a frame's bad estimate is counted and skipped alone; a frame that is no frame too
+        mixed = [_est("car-2", NOW, 1.0), b'{"vehicle": 7}', _est("car-3", NOW, 2.0)]
+        await gw.publish(keys.track_frame(1), track_frame_bytes(1, NOW, mixed))
+        await gw.publish(keys.track_frame(1), b'{"v": 1, "estimates": 5}')
+        await asyncio.sleep(0.05)
+        assert [v["vehicle"] for v in await state("vehicles", "car-2")] == ["car-2"]
+        assert [v["vehicle"] for v in await state("vehicles", "car-3")] == ["car-3"]
+        assert svc.counters["bad_track"] == 1 and svc.counters["bad_track_frame_schema"] == 1
         task.cancel()
 
     asyncio.run(scenario())

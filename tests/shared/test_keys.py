@@ -31,6 +31,8 @@ def test_layout_is_the_documented_one() -> None:
     assert k.occupancy_change("S01") == "parkwise/uab-campus/occupancy/S01"
     assert k.reject("rssi", "unknown_sensor") == "parkwise/uab-campus/reject/rssi/unknown_sensor"
     assert k.track("car-17") == "parkwise/uab-campus/track/car-17"
+    assert k.track_frame(3) == "parkwise/uab-campus/tracks/shard-3"
+    assert k.track_frames() == "parkwise/uab-campus/tracks/*"
     assert k.spot("P-001") == "parkwise/uab-campus/spot/P-001"
     assert k.zone("Z1") == "parkwise/uab-campus/zone/Z1"
     assert k.panel("PAN-1") == "parkwise/uab-campus/panel/PAN-1"
@@ -73,6 +75,7 @@ def _all_subscriptions(k: SiteKeys, a: str, shard: int) -> list[str]:
         k.rejects(),
         k.rejects(a),
         k.tracks(),
+        k.track_frames(),
         k.spots(),
         k.zones(),
         k.panels(),

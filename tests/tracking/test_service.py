@@ -12,7 +12,7 @@ from services.runtime.bus import MemoryBus, MemoryNetwork
 from services.tracking.service import TrackingService
 from services.tracking.settings import TrackingSettings
 from services.tracking.tracker import TrackerConfig
-from shared.contracts import TrackEstimate, decode, encode
+from shared.contracts import TrackEstimate, TrackFrame, decode, encode
 from shared.keys import SiteKeys, shard_of
 from shared.site import Site
 
@@ -62,5 +62,46 @@ def test_tracks_its_shard_only_and_publishes_estimates(site: Site) -> None:
             k = int(np.flatnonzero(drives.t_ms + 1_765_533_600_000 == e.ts_ms)[0])
             assert np.hypot(e.x_m - drives.truth[r, k, 0], e.y_m - drives.truth[r, k, 1]) < 6.0
         assert svc.counters["estimates"] == sent
+
+    asyncio.run(scenario())
+
+
+def test_estimates_go_out_as_one_frame_a_shard_and_on_vehicle_keys_only_when_followed(
+    site: Site,
+) -> None:
+    """The platform reads frames; a vehicle's own key is published while someone outside
+    subscribes to vehicle keys, and not otherwise."""
+    est = TrackEstimate.model_validate(TrackEstimate.model_json_schema()["examples"][0])
+    batch = [est.model_copy(update={"vehicle": f"car-{i}", "x_m": float(i)}) for i in range(3)]
+
+    async def scenario() -> None:
+        net = MemoryNetwork()
+        svc_bus, reader = MemoryBus(net), MemoryBus(net)
+        keys = SiteKeys(site.id)
+        svc = TrackingService(
+            site,
+            svc_bus,
+            TrackingSettings(shard=[0], shards=1, tick_ms=20),
+            config=TrackerConfig(self_calibrate=False),
+        )
+        frames = reader.subscribe(keys.track_frames())
+        task = asyncio.create_task(svc.run())
+        await asyncio.sleep(0.05)
+        await svc._publish_estimates(0, batch)  # nobody follows vehicle keys
+        sample = await asyncio.wait_for(frames.recv(), 2)
+        assert sample.key == keys.track_frame(0)
+        frame = decode(TrackFrame, sample.payload)
+        assert [e.vehicle for e in frame.estimates] == ["car-0", "car-1", "car-2"]
+        assert svc.counters["vehicle_key_estimates"] == 0
+        follower = reader.subscribe(keys.track("car-1"))  # one vehicle's key is followed
+        await svc._publish_estimates(0, batch)
+        await asyncio.wait_for(frames.recv(), 2)
+        got = decode(TrackEstimate, (await asyncio.wait_for(follower.recv(), 2)).payload)
+        assert got == batch[1] and svc.counters["vehicle_key_estimates"] == 3
+        follower.close()
+        await svc._publish_estimates(0, batch)
+        await asyncio.wait_for(frames.recv(), 2)
+        assert svc.counters["vehicle_key_estimates"] == 3 and svc.counters["frames"] == 3
+        task.cancel()
 
     asyncio.run(scenario())
