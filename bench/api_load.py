@@ -107,8 +107,8 @@ async def ws_load(args: argparse.Namespace) -> dict[str, Any]:
             async for now_ms, f in _frames(ws, lambda: not stop.is_set()):
                 kind = f["type"]
                 frames[kind] += 1
-                if kind == "track" and all_ready.is_set():
-                    delays.append(now_ms - f["data"]["ts_ms"])
+                if kind == "tracks" and all_ready.is_set():
+                    delays.extend(now_ms - d["ts_ms"] for d in f["data"])
                 elif kind == "heartbeat":
                     dropped[i] = f["data"]["dropped"]
 
@@ -154,15 +154,15 @@ async def sink(args: argparse.Namespace) -> dict[str, Any]:
         async for now_ms, f in _frames(
             ws, lambda: time.monotonic() < stop_at and not closed.is_set()
         ):
-            if f["type"] == "track":
-                d = f["data"]
-                if d["status"] == "coasting":
-                    coasting += 1
-                    continue
-                key = (d["vehicle"], d["ts_ms"])
-                if key not in seen:
-                    seen.add(key)
-                    delays.append(now_ms - d["ts_ms"])
+            if f["type"] == "tracks":
+                for d in f["data"]:
+                    if d["status"] == "coasting":
+                        coasting += 1
+                        continue
+                    key = (d["vehicle"], d["ts_ms"])
+                    if key not in seen:
+                        seen.add(key)
+                        delays.append(now_ms - d["ts_ms"])
             elif f["type"] == "heartbeat":
                 dropped = f["data"]["dropped"]
     return {"delays_ms": delays, "delivered": len(seen), "dropped": dropped, "coasting": coasting}

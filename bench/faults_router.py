@@ -395,7 +395,7 @@ async def run_router_restart(
             feed = _Field(site, keys, bus, rate_hz)
             assert await bus.wait_for_subscribers(feed.rssi_key, timeout_s=20)
             tasks.append(asyncio.create_task(feed.run(stop_field)))
-            await watch.until(lambda f: f["type"] == "track", 30)
+            await watch.until(lambda f: f["type"] == "tracks", 30)
             await watch.until(lambda f: f["type"] == "spot", 30)
             console.print("router_restart: frames flow; killing the router")
             await asyncio.sleep(1.0)
@@ -425,7 +425,7 @@ async def run_router_restart(
         await bus.close()
 
     frames = watch.frames
-    track_ts = {f["data"]["ts_ms"]: t for t, f in frames if f["type"] == "track"}
+    track_ts = {e["ts_ms"]: t for t, f in frames if f["type"] == "tracks" for e in f["data"]}
     sent_after = [(t, ts, routed) for t, ts, routed in feed.rssi if t >= back]
     applied = [ts for _, ts, routed in sent_after if routed and ts in track_ts]
     fresh_track = [track_ts[ts] - back for _, ts, _ in sent_after if ts in track_ts]

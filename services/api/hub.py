@@ -1,7 +1,9 @@
 """WebSocket fan-out: topics, bounded per-client queues, and nothing a slow client can stall.
 
 A frame is published once to a tuple of topics; every client subscribed to any of them
-gets it offered to its own queue (a ``deque`` with a maximum length: when it is full, the
+gets it offered to its own queue. A batch (the positions of one tracking tick) is offered
+as one frame a client, holding the items of the batch on any of that client's topics, in
+order (a ``deque`` with a maximum length: when it is full, the
 oldest frame is dropped and counted for that client). Offering never blocks, so the bus
 consumer that publishes never waits on a socket; each client has its own sender that
 drains its queue at the pace its socket takes.
@@ -16,11 +18,16 @@ from __future__ import annotations
 import asyncio
 import itertools
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 
 from services.api.auth import Principal
 
-__all__ = ["Client", "Hub", "topic_allowed"]
+__all__ = ["Client", "Hub", "batch_frame", "topic_allowed"]
+
+
+def batch_frame(kind: str, items: Sequence[str]) -> str:
+    """One server frame ``{"type": kind, "data": [item, ...]}`` of items already JSON."""
+    return '{"type":"' + kind + '","data":[' + ",".join(items) + "]}"
 
 
 class Client:
@@ -122,6 +129,19 @@ class Hub:
             c.offer(frame)
         self.frames_offered += len(targets)
         return len(targets)
+
+    def publish_batch(self, kind: str, items: Sequence[tuple[tuple[str, ...], str]]) -> int:
+        """Offer each client one ``batch_frame`` of the items (topics, JSON text) published
+        to any of its topics, in their order; how many clients got one."""
+        self.frames_in += len(items)
+        per_client: dict[Client, list[str]] = {}
+        for topics, item in items:
+            for c in self.subscribers(topics):
+                per_client.setdefault(c, []).append(item)
+        for c, mine in per_client.items():
+            c.offer(batch_frame(kind, mine))
+        self.frames_offered += len(per_client)
+        return len(per_client)
 
     @property
     def dropped(self) -> int:

@@ -171,15 +171,22 @@ class LiveState:
         if not isinstance(parsed, list) or len(parsed) != len(items):
             raise ValueError("a track frame's estimates must be a list")
         bad = self._bad["track"]
+        batch: list[tuple[tuple[str, ...], str]] = []
         for item, est in zip(items, parsed, strict=True):
             try:
                 if not isinstance(est, dict):
                     raise TypeError("an estimate must be an object")
-                self._on_track(item, est)
+                vehicle = self._on_track(item, est)
             except (KeyError, TypeError, ValueError):
                 bad.inc()
+                continue
+            if vehicle is not None:
+                batch.append(((f"vehicle:{vehicle}", "vehicles", "all"), item.decode()))
+        if batch:
+            self.hub.publish_batch("tracks", batch)
 
-    def _on_track(self, payload: bytes, data: dict[str, object]) -> None:
+    def _on_track(self, payload: bytes, data: dict[str, object]) -> str | None:
+        """Keep a vehicle's estimate if it is its newest: its vehicle, else None."""
         vehicle = data["vehicle"]
         ts = data["ts_ms"]
         if not isinstance(ts, int) or not isinstance(vehicle, str):
@@ -191,11 +198,11 @@ class LiveState:
         elif ts >= entry.ts_ms:
             entry.payload, entry.data, entry.ts_ms, entry.received_s = payload, data, ts, now
         else:
-            return  # older than what we have
+            return None  # older than what we have
         lat, lon = data["lat"], data["lon"]
         if isinstance(lat, float | int) and isinstance(lon, float | int):
             entry.trail.append((ts, float(lat), float(lon)))
-        self.hub.publish((f"vehicle:{vehicle}", "vehicles", "all"), self.frame("track", payload))
+        return vehicle
 
     def _on_spot(self, key: str, payload: bytes, data: dict[str, object]) -> None:
         zone = data["zone"]

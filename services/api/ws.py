@@ -9,8 +9,9 @@ operator subscribes to what it wants. Client messages (JSON)::
     {"op": "unsubscribe", "topic": ..., "id": ...}
     {"op": "ping"}
 
-Server frames: ``{"type": T, "data": ...}`` with T one of ``track`` (a TrackEstimate),
-``spot`` (SpotState), ``zone`` (ZoneState), ``panel`` (PanelState), ``reject`` (Reject);
+Server frames: ``{"type": T, "data": ...}`` with T one of ``tracks`` (a list of
+TrackEstimate: the positions of one tracking tick that the client may see and asked for, in
+one frame), ``spot`` (SpotState), ``zone`` (ZoneState), ``panel`` (PanelState), ``reject`` (Reject);
 and ``hello``, ``subscribed``, ``unsubscribed``, ``heartbeat`` (every
 ``ws_heartbeat_s``, with the client's ``dropped`` count), ``pong`` and ``error``. A new
 subscription first gets a snapshot (the current state, as the same frames).
@@ -35,7 +36,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from services.api.auth import Principal
 from services.api.clients import ServiceRefused
-from services.api.hub import Client, topic_allowed
+from services.api.hub import Client, batch_frame, topic_allowed
 from services.api.state import ApiState
 from services.runtime.clock import wall_ms
 from shared.keys import KeySpaceError, check_chunk
@@ -47,6 +48,7 @@ router = APIRouter()
 
 Topic = Literal["vehicle", "zone", "panel", "vehicles", "rejects", "all"]
 _WITH_ID = frozenset({"vehicle", "zone", "panel"})
+WIDE = frozenset({"vehicles", "all"})  # the topics of every vehicle's positions
 
 
 class ClientMessage(BaseModel):
@@ -87,15 +89,10 @@ async def snapshot(app: FastAPI, client: Client, topic: str) -> None:
         except ServiceRefused:
             return []
 
-    if kind == "vehicle":
-        e = live.latest(item)
-        if e is not None:
-            client.offer(live.frame("track", e.payload))
-    if kind in ("vehicles", "all"):
-        for v in list(live.vehicles):
-            e = live.latest(v)
-            if e is not None:
-                client.offer(live.frame("track", e.payload))
+    vehicles = [item] if kind == "vehicle" else list(live.vehicles) if kind in WIDE else []
+    latest = [e for e in map(live.latest, vehicles) if e is not None]
+    if latest:  # every position it may see, in one frame
+        client.offer(batch_frame("tracks", [e.payload.decode() for e in latest]))
     if kind == "zone":
         for z in await ask(parking.zones(item)):
             client.offer(_frame("zone", z))

@@ -94,8 +94,14 @@ async def test_operator_subscribes_and_gets_typed_frames_and_heartbeats(tmp_path
             assert snap[0] == {"type": "subscribed", "data": {"topic": "all"}}
             assert {f["data"]["zone"] for f in snap if f["type"] == "zone"} == {"Z1", "Z2"}
             await s.field.publish(TRACKS, frame_of(estimate("car-9", _now(), 3.0, 4.0)))
-            (track,) = [f for f in await frames_until(ws, lambda f: f["type"] == "track")]
-            assert track["data"]["vehicle"] == "car-9" and track["data"]["x_m"] == 3.0
+            (tracks,) = [f for f in await frames_until(ws, lambda f: f["type"] == "tracks")]
+            ((vehicle, x),) = [(t["vehicle"], t["x_m"]) for t in tracks["data"]]
+            assert (vehicle, x) == ("car-9", 3.0)
+            # one tick's positions in one frame, a bad estimate left out alone
+            batch = [estimate(f"car-{i}", _now(), float(i), 1.0) for i in range(3)]
+            await s.field.publish(TRACKS, frame_of(batch[0], b'{"vehicle": 5}', *batch[1:]))
+            (tracks,) = [f for f in await frames_until(ws, lambda f: f["type"] == "tracks")]
+            assert [t["vehicle"] for t in tracks["data"]] == ["car-0", "car-1", "car-2"]
             await s.field.publish(KEYS.occupancy_report("S01"), occupancy("S01", 2, True, _now()))
             got = await frames_until(
                 ws, lambda f: f["type"] == "spot" and f["data"]["status"] == "occupied"
@@ -126,13 +132,16 @@ async def test_driver_gets_only_its_vehicle_and_panel_only_its_panel(tmp_path: P
             connect(f"{url}?token={driver}") as d,
             connect(f"{url}?key={PANEL_KEY}") as p,
         ):
-            first = await frames_until(d, lambda f: f["type"] == "track")
-            assert [f["type"] for f in first] == ["hello", "subscribed", "track"]  # snapshot
+            first = await frames_until(d, lambda f: f["type"] == "tracks")
+            assert [f["type"] for f in first] == ["hello", "subscribed", "tracks"]  # snapshot
             await frames_until(p, lambda f: f["type"] == "panel")  # its snapshot
             await s.field.publish(TRACKS, frame_of(estimate("car-2", now, 5.0, 5.0)))
-            await s.field.publish(TRACKS, frame_of(estimate("car-1", now, 2.0, 2.0)))
-            nxt = await frames_until(d, lambda f: f["type"] == "track")
-            assert [f["data"]["vehicle"] for f in nxt if f["type"] == "track"] == ["car-1"]
+            await s.field.publish(
+                TRACKS, frame_of(estimate("car-2", now + 1, 5.0, 5.0), estimate("car-1", now, 2, 2))
+            )
+            nxt = await frames_until(d, lambda f: f["type"] == "tracks")
+            mine = [t["vehicle"] for f in nxt if f["type"] == "tracks" for t in f["data"]]
+            assert mine == ["car-1"]  # what it may see of the tick, nothing of car-2
             await d.send(
                 orjson.dumps({"op": "subscribe", "topic": "vehicle", "id": "car-2"}).decode()
             )
@@ -189,8 +198,8 @@ async def test_a_slow_client_loses_its_oldest_frames_and_stalls_no_one(tmp_path:
                 nonlocal received
                 while received < n:
                     f = orjson.loads(await fast.recv())
-                    if f["type"] == "track":
-                        received += 1
+                    if f["type"] == "tracks":
+                        received += len(f["data"])
 
             reader = asyncio.create_task(read_fast())
             pad = 0.0

@@ -104,10 +104,10 @@ def test_an_rssi_report_on_zenoh_becomes_a_position_on_a_websocket(
                     async with asyncio.timeout(10):
                         while True:
                             f = orjson.loads(await phone.recv())
-                            if f["type"] == "track" and f["data"]["ts_ms"] == rep.ts_ms:
+                            if f["type"] == "tracks" and f["data"][-1]["ts_ms"] == rep.ts_ms:
                                 break
                     latencies.append(time.perf_counter() - sent)
-                    est = f["data"]
+                    est = f["data"][-1]
                     assert est["vehicle"] == vehicle
                     err = np.hypot(
                         est["x_m"] - drives.truth[0, k, 0], est["y_m"] - drives.truth[0, k, 1]

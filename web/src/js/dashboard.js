@@ -352,7 +352,7 @@ async function start(cred) {
       if (s.state === "refused") signOut("Your session has ended: sign in again.");
     },
     onFrame(f) {
-      if (f.type === "track") onTrack(f.data);
+      if (f.type === "tracks") f.data.forEach(onTrack);
       else if (f.type === "spot") onSpot(f.data);
       else if (f.type === "zone") onZone(f.data);
       else if (f.type === "reject") onReject(f.data);

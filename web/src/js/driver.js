@@ -99,7 +99,7 @@ async function start(cred) {
       if (s.state === "live") refreshSpots();
     },
     onFrame(f) {
-      if (f.type === "track" && f.data.vehicle === vehicle) onTrack(f.data);
+      if (f.type === "tracks") f.data.filter((t) => t.vehicle === vehicle).forEach(onTrack);
       else if (f.type === "spot") onSpot(f.data);
     },
   });
