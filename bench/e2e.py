@@ -154,7 +154,9 @@ async def _bench(
             async def watch(sub: Any = sub, name: str = name) -> None:
                 async for sample in sub:
                     now = time.time_ns() / 1e6
-                    stage_ms[name].append(now - orjson.loads(sample.payload)["ts_ms"])
+                    doc = orjson.loads(sample.payload)  # a measurement frame, or an estimate
+                    for item in doc.get("reports", (doc,)):
+                        stage_ms[name].append(now - item["ts_ms"])
 
             watchers.append(asyncio.create_task(watch()))
     try:

@@ -5,8 +5,8 @@ instances of shard 0 of 1, ``tracking-a`` started first (it owns the shard) and
 ``tracking-b`` (its standby), sharing one ``--state-dir``. This process is the field: it
 publishes the RSSI reports of simulated drives (``VEHICLES`` vehicles on road R1, one
 report every ``PERIOD_S`` each, stamped with the wall clock) straight on the shard's
-measurement key, and receives every estimate. After ``BEFORE_S`` of traffic the owner gets
-SIGKILL; the traffic goes on for ``AFTER_S``.
+measurement key (a measurement frame of one report each), and receives every estimate.
+After ``BEFORE_S`` of traffic the owner gets SIGKILL; the traffic goes on for ``AFTER_S``.
 
 Measured:
 
@@ -52,6 +52,7 @@ from field.simulator.trajectory import drive_along_road
 from services.runtime.bus import BusSettings
 from services.runtime.bus.zenoh_bus import ZenohBus
 from shared.contracts import RssiReading, RssiReport, TrackEstimate, decode, encode
+from shared.frames import join_frame, meas_frame_head
 from shared.keys import SiteKeys
 from shared.site import Site, load_site
 
@@ -84,6 +85,7 @@ class Field:
 
     def __post_init__(self) -> None:
         self.keys = SiteKeys(self.site.id)
+        self.head = meas_frame_head("faults")
         traj = drive_along_road(self.site, "R1", 5.0 / 3.6)
         self.rssi = [
             simulate_arrays(
@@ -117,8 +119,8 @@ class Field:
         while time.monotonic() < end:
             for v in range(self.vehicles):
                 rep = self.report(v, self.step, time.time_ns() // 1_000_000)
-                key = self.keys.measurement_in_shard(0, rep.vehicle)
-                await self.bus.publish(key, encode(rep))
+                key = self.keys.measurement_frame(0)
+                await self.bus.publish(key, join_frame(self.head, [encode(rep)]))
                 self.sent[(rep.vehicle, rep.ts_ms)] = time.monotonic()
                 await asyncio.sleep(gap)
                 self.collect()

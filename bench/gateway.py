@@ -1,14 +1,15 @@
 """Gateway throughput: accepted reports per second against a bare relay, in the same run.
 
 A router and one relaying process run on this machine: first a *bare relay* (a bus client
-that republishes every field report it receives on a measurement key, unchecked), then
-the real gateway (``parkwise gateway``). The bench process publishes the same valid RSSI
-reports to each, as fast as the bus takes them, and counts what comes out on the
-measurement keys: throughput from the first publish to the last receipt, and the reports
-lost. Both relays are the same kind of process on the same bus adapter, so the ratio is
-what validation costs. The CPU time the relaying process spent per report is printed too:
-when the relay keeps up with the publisher, the throughput is the publisher's and the
-CPU time is what tells the two apart.
+that republishes every field report it receives on a measurement key, unchecked, one
+frame of one report each), then the real gateway (``parkwise gateway``, which sends
+measurement frames of many reports). The bench process publishes the same valid RSSI
+reports to each, as fast as the bus takes them, and counts the reports of the
+measurement frames that come out: throughput from the first publish to the last
+receipt, and the reports lost. Both relays are the same kind of process on the same bus
+adapter, so the ratio is what validation costs. The CPU time the relaying process spent
+per report is printed too: when the relay keeps up with the publisher, the throughput is
+the publisher's and the CPU time is what tells the two apart.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from services.console import phase
 from services.runtime.bus import BusSettings
 from services.runtime.bus.zenoh_bus import ZenohBus
 from services.runtime.clock import wall_ms
+from shared.frames import join_frame, meas_frame_head, meas_reports
 from shared.keys import SiteKeys
 
 __all__ = ["run"]
@@ -71,11 +73,12 @@ async def _relay(endpoint: str) -> None:
     stop = asyncio.Event()
     asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, stop.set)
     sub = bus.subscribe(keys.rssi_reports(), queue_size=1_000_000, local=False)
+    head = meas_frame_head("relay")
 
     async def pump() -> None:
         async for sample in sub:
-            station = sample.key.rsplit("/", 1)[1]
-            await bus.publish(keys.measurement_in_shard(0, station), sample.payload)
+            frame = join_frame(head, [bytes(sample.payload)])
+            await bus.publish(keys.measurement_frame(0), frame)
 
     task = asyncio.create_task(pump())
     print("ready", flush=True)
@@ -95,7 +98,7 @@ async def _measure(
         assert await bus.wait_for_subscribers(payloads[0][0], timeout_s=20), "relay not up"
         probe_deadline = time.monotonic() + 20
         while time.monotonic() < probe_deadline:  # the relay's output reaches us too
-            if await bus.wait_for_subscribers(keys.measurement_in_shard(0, "x"), timeout_s=1):
+            if await bus.wait_for_subscribers(keys.measurement_frame(0), timeout_s=1):
                 break
         cpu0 = cpu.process_seconds(relay_pid)
         t0 = time.perf_counter()
@@ -109,10 +112,10 @@ async def _measure(
             if left <= 0:
                 break
             try:
-                await asyncio.wait_for(sub.recv(), min(left, 2.0))
+                sample = await asyncio.wait_for(sub.recv(), min(left, 2.0))
             except TimeoutError:
                 break
-            got += 1
+            got += len(meas_reports(sample.payload)[0])
             last = time.perf_counter()
         spent = cpu.process_seconds(relay_pid) - cpu0
         return got / max(last - t0, 1e-9), len(payloads) - got, spent / max(got, 1) * 1e6

@@ -4,7 +4,8 @@ A router and the gateway (``parkwise gateway``) run as their own processes. This
 is the field: a plain Zenoh client session publishing valid RSSI and occupancy reports of
 simulated stations and of the spot sensors of ``uab-campus`` at a steady rate, with bad
 messages mixed in; and a second session (a ``ZenohBus``) watching what comes out:
-accepted reports on ``meas/<shard>/<vehicle>`` and ``occupancy/<sensor>``, refusals on
+accepted reports in the measurement frames of ``meas/<shard>`` (each frame's items taken
+back as they were sent) and on ``occupancy/<sensor>``, refusals on
 ``reject/<kind>/<reason>``.
 
 The bad messages are
@@ -59,6 +60,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal, Protocol
 from unittest import mock
 
+import msgspec
 import orjson
 import typer
 from rich.console import Console
@@ -135,7 +137,7 @@ def is_identifier(value: object) -> bool:
     return shared_is_identifier(value)
 
 
-def field_key(kind: Kind, source: str) -> str:
+def field_key(kind: Kind | Literal["rssi-frame"], source: str) -> str:
     """The field key of a station or sensor chunk, unchecked (hostile chunks included)."""
     return f"parkwise/{SITE_ID}/field/{kind}/{source}"
 
@@ -159,6 +161,12 @@ class Hostile:
     expected: Reason
     derive: str = ""
     odd_source: bool = False
+    frame: bool = False  # published on field/rssi-frame/<source>: a frame or one of its items
+
+    @property
+    def key(self) -> str:
+        """The field key it is published on."""
+        return field_key("rssi-frame" if self.frame else self.kind, self.source)
 
 
 @dataclass(frozen=True, slots=True)
@@ -196,6 +204,36 @@ class Verdict:
     @property
     def odd_source(self) -> bool:
         return self.reason is not None and not is_identifier(self.reject_source)
+
+
+def classify_frame(source: str, payload: bytes, *, limits: GatewayLimits = LIMITS) -> Verdict:
+    """The refusal a whole station frame on ``field/rssi-frame/<source>`` must get, or
+    ``Verdict(None)`` when it is a frame (its items are then each a report, ``classify``).
+    """
+    if len(payload) > limits.max_frame_bytes:
+        return Verdict(Reason.OVERSIZED, source)
+    try:
+        raw = orjson.loads(payload)
+    except orjson.JSONDecodeError:
+        return Verdict(Reason.MALFORMED_JSON, source)
+    if not isinstance(raw, dict):
+        return Verdict(Reason.NOT_AN_OBJECT, source)
+    station, reports = raw.get("station"), raw.get("reports")
+    if (
+        set(raw) != {"v", "station", "reports"}
+        or type(raw["v"]) is not int
+        or raw["v"] != 1
+        or not is_identifier(station)
+        or not isinstance(reports, list)
+    ):
+        return Verdict(Reason.NOT_A_FRAME, source)
+    if station != source:
+        return Verdict(Reason.SOURCE_MISMATCH, source)
+    if len(reports) > limits.max_frame_reports:
+        return Verdict(Reason.TOO_MANY_REPORTS, source)
+    if not reports:
+        return Verdict(Reason.NOT_A_FRAME, source)
+    return Verdict(None)
 
 
 def classify(
@@ -359,6 +397,35 @@ class ValidTraffic:
     def occupancy(self, now_ms: int) -> Accepted:
         return self._accept("occupancy", self._occ_obj(now_ms))
 
+    def frame(self, now_ms: int) -> tuple[str, bytes, list[Accepted], list[Hostile]]:
+        """A station frame of valid reports with a bad one or two among them: the station,
+        the frame, its valid reports (each delivered) and its bad ones (each refused)."""
+        station = self.rng.choice(self.stations)
+        good: list[Accepted] = []
+        for _ in range(self.rng.randint(2, 6)):
+            obj = self._rssi_obj(now_ms)
+            obj = {**obj, "station": station, "seq": self._next_seq(station)}
+            good.append(self._accept("rssi", obj, name="frame item"))
+        s0 = self.sensors[0]
+        bad_objs: dict[Reason, dict[str, Any]] = {
+            Reason.UNKNOWN_SENSOR: _rssi_obj(
+                station, self._next_seq(station), now_ms, [("S99", -60.0)]
+            ),
+            Reason.RSSI_OUT_OF_RANGE: _rssi_obj(
+                station, self._next_seq(station), now_ms, [(s0, -200.0)]
+            ),
+            Reason.SOURCE_MISMATCH: _rssi_obj("obu-x", 1, now_ms, [(s0, -60.0)]),
+            Reason.CLOCK_SKEW: _rssi_obj(station, self._next_seq(station), 0, [(s0, -60.0)]),
+        }
+        bad_objs[Reason.SCHEMA] = {**bad_objs[Reason.UNKNOWN_SENSOR], "seq": "7"}
+        bad = [
+            Hostile(f"frame item:{reason}", "rssi", station, _dumps(obj), reason, frame=True)
+            for reason, obj in self.rng.sample(sorted(bad_objs.items()), self.rng.randint(1, 2))
+        ]
+        items = [a.payload for a in good] + [b.payload for b in bad]
+        self.rng.shuffle(items)
+        return station, station_frame_of({"v": 1, "station": station}, items), good, bad
+
     def next(self, now_ms: int) -> Accepted:
         """Two RSSI reports for one occupancy report, on average."""
         return self.rssi(now_ms) if self.rng.random() < 2 / 3 else self.occupancy(now_ms)
@@ -496,6 +563,11 @@ _INVALID_UTF8 = {
     "cut_sequence": b"\xe2\x82",
     "five_bytes": b"\xf8\x88\x80\x80\x80",
 }
+
+
+def station_frame_of(head: dict[str, Any], reports: Sequence[bytes]) -> bytes:
+    """A station frame of the fields ``head`` and the raw JSON ``reports``, unchecked."""
+    return _dumps(head)[:-1] + b',"reports":[' + b",".join(reports) + b"]}"
 
 
 def _with_raw(obj: dict[str, Any], path: str, raw: bytes) -> bytes:
@@ -734,11 +806,50 @@ def corpus(now_ms: int, sensors: Sequence[str]) -> list[Hostile]:
         keyed.append((SM, f"key:{name}_mismatch", const(whole("obu-1")), "rssi", chunk))
         keyed.append((N, f"key:{name}_occupancy", const(b"[]"), "occupancy", chunk))
 
+    # whole station frames refused as such (on field/rssi-frame/<tag>)
+    def frame(reports: Sequence[bytes], station: str | None = None, **over: Any) -> Make:
+        def make(t: str) -> bytes:
+            head = {"v": 1, "station": station or t, **over}
+            return station_frame_of(head, reports)
+
+        return make
+
+    one_report = [whole("obu-1")]
+    lim = LIMITS
+    framed: list[tuple[Reason, str, Make]] = [
+        (Reason.OVERSIZED, "frame:oversized", frame([b'"' + b"x" * lim.max_frame_bytes + b'"'])),
+        (M, "frame:truncated", lambda t: frame(one_report)(t)[:-2]),
+        (M, "frame:nan", frame([b"NaN"])),
+        (N, "frame:array", const(b"[" + one_report[0] + b"]")),
+        (N, "frame:string", const(b'"frame"')),
+        (Reason.NOT_A_FRAME, "frame:empty", frame([])),
+        (Reason.NOT_A_FRAME, "frame:v2", frame(one_report, v=2)),
+        (Reason.NOT_A_FRAME, "frame:v_true", frame(one_report, v=True)),
+        (Reason.NOT_A_FRAME, "frame:extra_field", frame(one_report, extra=1)),
+        (Reason.NOT_A_FRAME, "frame:no_reports", const(b'{"v": 1, "station": "x"}')),
+        (
+            Reason.NOT_A_FRAME,
+            "frame:reports_object",
+            lambda t: _dumps({"v": 1, "station": t, "reports": {}}),
+        ),
+        (Reason.NOT_A_FRAME, "frame:station_nasty", frame(one_report, station="obu 1")),
+        (Reason.SOURCE_MISMATCH, "frame:other_station", frame(one_report, station="obu-2")),
+        (
+            Reason.TOO_MANY_REPORTS,
+            "frame:too_many_reports",
+            frame([b"1"] * (lim.max_frame_reports + 1)),
+        ),
+    ]
+
     out: list[Hostile] = []
 
     def add(reason: Reason, name: str, make: Make, kind: Kind, source: str = "") -> None:
         tag = source or f"hc-{next(numbers):03d}"
         out.append(Hostile(name, kind, tag, make(tag), reason))
+
+    for reason, name, make in framed:
+        tag = f"hc-{next(numbers):03d}"
+        out.append(Hostile(name, "rssi", tag, make(tag), reason, frame=True))
 
     for kind in KINDS:
         for name, raw in _TOP_LEVEL.items():
@@ -1174,7 +1285,10 @@ def generate(
     discarded: Counter[str] = Counter()
     for item in corpus(now_ms, sensors):
         if not item.derive:
-            verdict = classify(item.kind, item.source, item.payload, now_ms, known)
+            if item.frame:
+                verdict = classify_frame(item.source, item.payload)
+            else:
+                verdict = classify(item.kind, item.source, item.payload, now_ms, known)
             assert verdict.reason == item.expected, (item.name, verdict, item.payload[:200])
             item = replace(item, odd_source=verdict.odd_source)
             if item.odd_source and not include_odd_sources:
@@ -1221,7 +1335,7 @@ def _final_stats(log: Path) -> dict[str, int]:
 
 # --- the storm ----------------------------------------------------------------------------
 
-VALID, BAD, BADKEY, EDGE = 0, 1, 2, 3
+VALID, BAD, BADKEY, EDGE, FRAME = 0, 1, 2, 3, 4
 
 
 @dataclass
@@ -1261,6 +1375,8 @@ async def _storm(
     events += [(i / rate_hz, VALID, i) for i in range(n_valid)]
     events += [(rng.uniform(0, storm_s), EDGE, i) for i in range(len(edges))]
     events += [(rng.uniform(0, storm_s), BADKEY, i) for i in range(len(gen.keys))]
+    # station frames of valid reports with bad ones among them, about one in 50 messages
+    events += [(rng.uniform(0, storm_s), FRAME, i) for i in range(max(1, n_bad // 50))]
     events.sort()
 
     observer = await ZenohBus.open(BusSettings(connect=[endpoint]))
@@ -1286,13 +1402,22 @@ async def _storm(
         )
         meas = observer.subscribe(keys.measurements(), queue_size=10 * n_valid + 10_000)
         occs = observer.subscribe(keys.occupancy_changes(), queue_size=10 * n_valid + 10_000)
+        outs: list[Sample] = []  # one a report: a frame's items apart, each on its frame's key
+
+        def out_count() -> int:
+            while (s := meas.get_nowait()) is not None:
+                outs.extend(Sample(s.key, item) for item in _frame_items(s.payload))
+            while (s := occs.get_nowait()) is not None:
+                outs.append(s)
+            return len(outs)
+
         if not await observer.wait_for_subscribers(keys.rssi_report("probe"), timeout_s=30):
             raise RuntimeError("the gateway did not subscribe to the field keys within 30 s")
         # warm-up: one report of each kind through, which also seeds the replays
         for acc in (traffic.rssi(wall_ms()), traffic.occupancy(wall_ms())):
             send_valid(acc)
         deadline = time.monotonic() + 20
-        while meas.received + occs.received < 2:
+        while out_count() < 2:
             if time.monotonic() > deadline:
                 raise RuntimeError("the gateway does not pass valid reports on")
             await asyncio.sleep(0.01)
@@ -1316,6 +1441,11 @@ async def _storm(
                     send_valid(traffic.next(now))
                 elif what == EDGE:
                     send_valid(edges[idx](now))
+                elif what == FRAME:
+                    station, frame, good, bad = traffic.frame(now)
+                    put(field_key("rssi-frame", station), frame)
+                    sent_valid.extend(good)
+                    sent_bad.extend(bad)
                 elif what == BADKEY:
                     bk = gen.keys[idx]
                     put(bk.key, bk.payload)
@@ -1324,7 +1454,7 @@ async def _storm(
                     item = gen.bad[idx]
                     if item.derive:
                         item = derive(item, traffic.base(item.kind), rng)
-                    put(field_key(item.kind, item.source), item.payload)
+                    put(item.key, item.payload)
                     sent_bad.append(item)
         storm = time.perf_counter() - t0
 
@@ -1334,7 +1464,7 @@ async def _storm(
         quiet_since = time.monotonic()
         hard = time.monotonic() + 120
         while time.monotonic() < hard:
-            got = (rejects.received, meas.received + occs.received)
+            got = (rejects.received, out_count())
             if got[0] >= want_rejects and got[1] >= want_out:
                 await asyncio.sleep(0.3)  # anything extra (a leak) has a moment to show
                 break
@@ -1348,19 +1478,17 @@ async def _storm(
         accepts_after = False
         if gateway.running:
             probe = [traffic.rssi(wall_ms()), traffic.occupancy(wall_ms())]
-            before = meas.received + occs.received
+            before = out_count()
             for acc in probe:
                 send_valid(acc)
             deadline = time.monotonic() + 10
-            while meas.received + occs.received < before + 2 and time.monotonic() < deadline:
+            while out_count() < before + 2 and time.monotonic() < deadline:
                 await asyncio.sleep(0.02)
             await asyncio.sleep(0.2)
-            accepts_after = meas.received + occs.received >= before + 2
+            accepts_after = out_count() >= before + 2
 
-        outputs: list[Sample] = []
-        for sub in (meas, occs):
-            while (s := sub.get_nowait()) is not None:
-                outputs.append(s)
+        out_count()
+        outputs = outs
         got_rejects: list[Reject] = []
         while (s := rejects.get_nowait()) is not None:
             got_rejects.append(Reject.model_validate_json(s.payload))
@@ -1387,12 +1515,27 @@ async def _storm(
         await observer.close()
 
 
+class _FrameItems(msgspec.Struct):
+    reports: list[msgspec.Raw]
+
+
+_FRAME_ITEMS = msgspec.json.Decoder(_FrameItems)
+
+
+def _frame_items(payload: bytes) -> list[bytes]:
+    """The items of a measurement frame, each as its bytes; a broken frame as one item."""
+    try:
+        return [bytes(r) for r in _FRAME_ITEMS.decode(payload).reports]
+    except msgspec.DecodeError:
+        return [payload]  # counted misrouted: not a report
+
+
 def _tally(out: _Outcome) -> dict[str, Any]:
     """Sent against received: refusals matched to bad messages, reports to valid ones."""
     expected: dict[tuple[str, str, int], Counter[str]] = {}
     names: dict[tuple[str, str, int], list[str]] = {}
     for item in out.sent_bad:
-        g: tuple[str, str, int] = (item.kind, field_key(item.kind, item.source), len(item.payload))
+        g: tuple[str, str, int] = (item.kind, item.key, len(item.payload))
         expected.setdefault(g, Counter())[str(item.expected)] += 1
         names.setdefault(g, []).append(item.name)
     received: dict[tuple[str, str, int], Counter[str]] = {}
@@ -1423,9 +1566,9 @@ def _tally(out: _Outcome) -> dict[str, Any]:
     for s in out.outputs:
         try:
             if "/meas/" in s.key:
-                _, shard, vehicle = parse_meas(s.key)
+                _, shard = parse_meas(s.key)
                 report = RssiReport.model_validate_json(s.payload)
-                misrouted += shard != shard_of(report.vehicle, SHARDS) or vehicle != report.vehicle
+                misrouted += shard != shard_of(report.vehicle, SHARDS)
                 delivered[s.payload] += 1
             else:
                 sensor = parse_occupancy_change(s.key).sensor

@@ -1,16 +1,19 @@
 """A live feed: simulated base stations and spot sensors publishing on the bus in real time.
 
-Vehicles come from ``random_scenario``; their RSSI reports are published on each
-station's field key at the pace of the scenario (``speed`` x real time), stamped with the
-wall clock. Spot sensors publish an occupancy report at start, then spots change state at
-random (a mean dwell per spot) with one report per change, each sensor with its own
-``seq``. Ground truth is published too, on ``.../sim/truth/<vehicle>``, for tests and the
-dashboard. The feed ends after ``duration_s`` (of scenario time).
+Vehicles come from ``random_scenario``; their RSSI reports are published by each station
+at the pace of the scenario (``speed`` x real time), stamped with the wall clock: what a
+station has within ``frame_ms`` goes out as one station frame, a lone report on its own
+(``field.frames.StationFrames``; ``frame_ms=0``: every report alone). In the simulator
+each vehicle is its own station, reporting once a ``report_period_s``, so a window of
+20 ms holds a frame only when the period is that short. Spot sensors publish an occupancy
+report at start, then spots change state at random (a mean dwell per spot) with one report
+per change, each sensor with its own ``seq``. Ground truth is published too, on
+``.../sim/truth/<vehicle>``, for tests and the dashboard. The feed ends after
+``duration_s`` (of scenario time).
 """
 
 from __future__ import annotations
 
-import asyncio
 import dataclasses
 import time
 from collections import Counter
@@ -18,6 +21,7 @@ from collections import Counter
 import numpy as np
 import orjson
 
+from field.frames import StationFrames
 from field.simulator.scenario import random_scenario, simulate_payloads
 from services.runtime.bus import Bus
 from services.runtime.clock import wall_ms
@@ -25,12 +29,6 @@ from shared.keys import SiteKeys
 from shared.site import Site
 
 __all__ = ["feed"]
-
-
-async def _sleep_until(monotonic_s: float) -> None:
-    delay = monotonic_s - time.monotonic()
-    if delay > 0:
-        await asyncio.sleep(delay)
 
 
 async def feed(
@@ -44,6 +42,7 @@ async def feed(
     mean_dwell_s: float = 300.0,
     occupancy: bool = True,
     start_within_s: float = 5.0,
+    frame_ms: float = 20.0,
 ) -> Counter[str]:
     """Publish until the scenario ends; returns what was sent, by kind."""
     if speed <= 0:
@@ -59,6 +58,7 @@ async def feed(
     occupied = {s: bool(rng.random() < 0.6) for s in sensors}
     seqs = dict.fromkeys(sensors, 0)
     sent: Counter[str] = Counter()
+    frames = StationFrames(bus, keys, frame_ms)
     loop_start = time.monotonic()
 
     async def occupancy_report(sensor: str, ts_ms: int) -> None:
@@ -86,17 +86,19 @@ async def feed(
     for t_ms, kind, payload in simulate_payloads(scen):
         t_s = t_ms / 1000.0
         while next_change <= t_s:  # spot changes due before this message, each on time
-            await _sleep_until(loop_start + next_change / speed)
+            await frames.sleep_until(loop_start + next_change / speed)
             sensor = sensors[int(rng.integers(len(sensors)))]
             occupied[sensor] = not occupied[sensor]
             await occupancy_report(sensor, start_ms + int(next_change * 1000 / speed))
             next_change += rng.exponential(1.0 / rate_per_s)
-        await _sleep_until(loop_start + t_s / speed)
+        await frames.sleep_until(loop_start + t_s / speed)
         if speed != 1.0:  # stamp on the wall clock when running faster or slower
             payload = {**payload, "ts_ms": start_ms + int(t_ms / speed)}
         if kind == "rssi":
-            await bus.publish(keys.rssi_report(payload["station"]), orjson.dumps(payload))
+            await frames.add(payload["station"], orjson.dumps(payload))
         elif kind == "truth":
             await bus.publish(keys.sim_truth(payload["vehicle"]), orjson.dumps(payload))
         sent[kind] += 1
+    await frames.flush()
+    sent["rssi_frames"] = frames.frames
     return sent

@@ -2,8 +2,15 @@
 
 For every message under ``parkwise/<site>/field/**``:
 
-- an accepted RSSI report is published, unchanged, on the measurement key of its vehicle's
-  tracking shard (``shard_of(vehicle, shards)``);
+- an RSSI report comes alone (``field/rssi/<station>``) or in a station frame
+  (``field/rssi-frame/<station>``, ``shared.frames.StationFrame``): a frame is checked
+  whole, then each of its reports on its own, exactly as a single one, so that a bad
+  report is refused alone and the rest of its frame goes on;
+- an accepted RSSI report is buffered, its bytes unchanged, for its vehicle's tracking
+  shard (``shard_of(vehicle, shards)``); every ``frame_ms``, and as soon as a shard holds
+  ``frame_max_reports``, each shard's buffer goes out as one ``MeasurementFrame`` on
+  ``.../meas/<shard>`` (the accepted bytes joined, not encoded again); what is buffered
+  goes out too when the service stops;
 - an accepted occupancy report is numbered in the gateway's journal (``gateway.journal``)
   and published as an ``OccupancyEntry`` on the occupancy-change key of its sensor; once a
   second the journal head goes out on ``.../journal/<instance>`` and
@@ -35,8 +42,16 @@ from gateway.validation import FieldValidator, Refusal
 from services.runtime.bus import Bus, BusError, Query, QueryRefused
 from services.runtime.clock import wall_ms
 from shared.contracts import JournalHead, Reject, encode
+from shared.frames import join_frame, meas_frame_head
 from shared.ids import is_identifier
-from shared.keys import KeySpaceError, SiteKeys, parse_occupancy_report, parse_rssi_report
+from shared.keys import (
+    KeySpaceError,
+    SiteKeys,
+    parse_occupancy_report,
+    parse_rssi_frame,
+    parse_rssi_report,
+    shard_of,
+)
 from shared.site import Site
 
 __all__ = ["GatewayService"]
@@ -74,7 +89,10 @@ class GatewayService:
         self.counters: Counter[str] = self.validator.counters
         self.instance = settings.instance
         self._sources: dict[str, str] = {}
-        self._meas_keys: dict[str, str] = {}
+        self._shard_of: dict[str, int] = {}
+        self._meas_keys = [self.keys.measurement_frame(k) for k in range(self.shards)]
+        self._pending: list[list[bytes]] = [[] for _ in range(self.shards)]
+        self._frame_head = meas_frame_head(self.instance)
         self._subscription: Any = None
         self.started_ms = clock_ms()
         self.recent: deque[Reject] = deque(maxlen=100)
@@ -91,15 +109,10 @@ class GatewayService:
                 )
                 if rssi is None:
                     return False
-                meas = self._meas_keys.get(rssi.vehicle)
-                if meas is None:
-                    meas = self._remember(
-                        self._meas_keys,
-                        rssi.vehicle,
-                        self.keys.measurement(rssi.vehicle, self.shards),
-                    )
-                await self.bus.publish(meas, payload)
+                await self._route(rssi.vehicle, payload)
                 return True
+            if "/field/rssi-frame/" in key:
+                return await self._frame(key, payload, now) > 0
             if "/field/occupancy/" in key:
                 occupancy = await self._checked(
                     key, payload, now, parse_occupancy_report, self.validator.check_occupancy
@@ -119,6 +132,64 @@ class GatewayService:
                 extra={"key": key, "error": str(exc)},
             )
             return False
+
+    async def _frame(self, key: str, payload: bytes, now: int) -> int:
+        """Split a station frame: each report checked and routed on its own; how many went on."""
+        station = self._source_of(key, parse_rssi_frame)
+        items = self.validator.check_frame(payload, station)
+        if isinstance(items, Refusal):
+            await self._reject(items, key, payload, station, now)
+            return 0
+        accepted = 0
+        check = self.validator.check_rssi
+        for raw in items:
+            item = bytes(raw)
+            rssi = check(item, now, station)
+            if isinstance(rssi, Refusal):
+                await self._reject(rssi, key, item, station, now)
+                continue
+            await self._route(rssi.vehicle, item)
+            accepted += 1
+        return accepted
+
+    async def _route(self, vehicle: str, item: bytes) -> None:
+        """Buffer an accepted report for its shard; a full buffer goes out at once."""
+        shard = self._shard_of.get(vehicle)
+        if shard is None:
+            if len(self._shard_of) >= 100_000:  # bounded, as the other caches
+                self._shard_of.clear()
+            shard = self._shard_of[vehicle] = shard_of(vehicle, self.shards)
+        pending = self._pending[shard]
+        pending.append(item)
+        if len(pending) >= self.settings.frame_max_reports:
+            await self._flush_shard(shard)
+
+    async def _flush_shard(self, shard: int) -> None:
+        items = self._pending[shard]
+        if not items:
+            return
+        self._pending[shard] = []
+        self.counters["meas_frames"] += 1
+        await self.bus.publish(self._meas_keys[shard], join_frame(self._frame_head, items))
+
+    async def flush(self) -> None:
+        """Publish every shard's buffered reports now, one frame a shard."""
+        for shard in range(self.shards):
+            await self._flush_shard(shard)
+
+    def pending(self) -> int:
+        """Accepted reports buffered and not yet published."""
+        return sum(len(p) for p in self._pending)
+
+    async def _frames(self) -> None:
+        period = self.settings.frame_ms / 1000
+        while True:
+            await asyncio.sleep(period)
+            try:
+                await self.flush()
+            except BusError as exc:
+                self.counters["frame_errors"] += 1
+                log.warning("measurement frame not sent", extra={"error": str(exc)})
 
     async def _checked(
         self,
@@ -245,12 +316,19 @@ class GatewayService:
         ):
             self._subscription = samples
             heartbeats = asyncio.create_task(self._heartbeats())
+            frames = asyncio.create_task(self._frames())
             try:
                 await self._consume(samples)
             finally:
-                heartbeats.cancel()
-                with contextlib.suppress(asyncio.CancelledError):
-                    await heartbeats
+                for task in (heartbeats, frames):
+                    task.cancel()
+                    with contextlib.suppress(asyncio.CancelledError):
+                        await task
+                # nothing accepted is lost at a stop: the last frames go out first
+                try:
+                    await self.flush()
+                except BusError as exc:
+                    log.warning("last measurement frames not sent", extra={"error": str(exc)})
 
     async def _consume(self, samples: Any) -> None:
         async for sample in samples:

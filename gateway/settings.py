@@ -24,9 +24,18 @@ class GatewaySettings(ServiceSettings):
     queue_size: int = Field(
         default=200_000, ge=1, description="Field messages queued before they are counted lost"
     )
+    frame_ms: int = Field(
+        default=10,
+        ge=1,
+        le=1_000,
+        description="How long accepted reports wait to go out in one frame a tracking shard",
+    )
+    frame_max_reports: int = Field(
+        default=500, ge=1, le=100_000, description="A shard's frame goes out at once at this size"
+    )
     heartbeat_ms: int = Field(default=1_000, ge=10, le=60_000, description="Journal head period")
     limits: GatewayLimits = Field(
         default_factory=GatewayLimits,
         description="What the gateway accepts (payload size, readings, RSSI range, clock skew,"
-        " sequence window, sources remembered), as JSON",
+        " sequence window, sources remembered, station frame size and reports), as JSON",
     )

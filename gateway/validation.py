@@ -19,7 +19,16 @@ reason              refused when
                     ``seq`` is too old to be checked (below the remembered window)
 ``source_mismatch``  the station or sensor in the payload is not the one of the key it
                     was published on
+``not_a_frame``     a station frame is a JSON object but not a ``StationFrame``
+``too_many_reports``  a station frame has more than ``max_frame_reports`` reports
 ==================  ==========================================================
+
+A station frame (``field/rssi-frame/<station>``, ``shared.frames.StationFrame``) is first
+checked whole: ``oversized`` (beyond ``max_frame_bytes``), ``malformed_json``,
+``not_an_object``, ``not_a_frame``, ``too_many_reports`` and ``source_mismatch`` (its
+station is not its key's) refuse all of it, once. Then each of its reports is checked on
+its own, exactly as a single report on ``field/rssi/<station>`` (every reason of the
+table above): a bad one is refused alone and the others are accepted.
 
 Sequence numbers are per source (station or sensor). Reordering is allowed: a ``seq``
 never seen before is accepted even if it is lower than the highest one, as long as it is
@@ -42,12 +51,13 @@ from collections import Counter, OrderedDict
 from collections.abc import Hashable
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Annotated, Literal, TypeVar
+from typing import TypeVar
 
 import msgspec
 import orjson
 
 from shared.contracts import ContractError, OccupancyReport, RssiReport, validate
+from shared.frames import STATION_FRAME_DECODER, AcceptedReading, AcceptedRssi, RawStationFrame
 from shared.ids import is_identifier
 from shared.site import Site
 
@@ -62,40 +72,6 @@ __all__ = [
 ]
 
 M = TypeVar("M", RssiReport, OccupancyReport)
-
-# shared.contracts.Identifier, checked on the fast path for the station and the vehicle (a
-# sensor id is checked against the site, whose ids are identifiers)
-_Str64 = Annotated[str, msgspec.Meta(min_length=1, max_length=64)]
-
-
-class AcceptedReading(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """One reading of an accepted RSSI report."""
-
-    sensor: _Str64
-    rssi_dbm: float
-
-
-class AcceptedRssi(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """An accepted RSSI report: the fields of ``RssiReport``, checked, without a model."""
-
-    station: _Str64
-    vehicle: _Str64
-    seq: Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1)]
-    ts_ms: Annotated[int, msgspec.Meta(ge=0, le=2**53 - 1)]
-    readings: Annotated[tuple[AcceptedReading, ...], msgspec.Meta(max_length=4096)]
-    v: Literal[1] = 1
-
-    @classmethod
-    def of(cls, report: RssiReport) -> AcceptedRssi:
-        return cls(
-            report.station,
-            report.vehicle,
-            report.seq,
-            report.ts_ms,
-            tuple(AcceptedReading(r.sensor, float(r.rssi_dbm)) for r in report.readings),
-            report.v,
-        )
-
 
 _RSSI_DECODER = msgspec.json.Decoder(AcceptedRssi)
 
@@ -114,6 +90,8 @@ class Reason(StrEnum):
     DUPLICATE = "duplicate"
     REPLAYED_SEQ = "replayed_seq"
     SOURCE_MISMATCH = "source_mismatch"
+    NOT_A_FRAME = "not_a_frame"
+    TOO_MANY_REPORTS = "too_many_reports"
 
 
 @dataclass(frozen=True)
@@ -128,10 +106,14 @@ class GatewayLimits:
     max_future_skew_ms: int = 5_000
     seq_window: int = 4096
     max_sources: int = 200_000
+    max_frame_bytes: int = 512 * 1024
+    max_frame_reports: int = 256
 
     def __post_init__(self) -> None:
         if self.max_payload_bytes < 64 or self.max_readings < 1 or self.seq_window < 1:
             raise ValueError("limits must be positive (payload >= 64 bytes)")
+        if self.max_frame_bytes < self.max_payload_bytes or self.max_frame_reports < 1:
+            raise ValueError("a frame must hold at least one report of the largest size")
         if self.rssi_min_dbm >= self.rssi_max_dbm:
             raise ValueError("rssi_min_dbm must be below rssi_max_dbm")
         if self.max_past_skew_ms < 0 or self.max_future_skew_ms < 0 or self.max_sources < 1:
@@ -307,6 +289,45 @@ class FieldValidator:
             return self._refuse("occupancy", exc)
         self.counters["accepted_occupancy"] += 1
         return report
+
+    def check_frame(
+        self, payload: bytes, station: str | None = None
+    ) -> list[msgspec.Raw] | Refusal:
+        """The undecoded reports of a station frame, or the refusal of the whole frame.
+
+        Each report is then checked with ``check_rssi``, on its own.
+        """
+        lim = self.limits
+        try:
+            if len(payload) > lim.max_frame_bytes:
+                raise _RefusedError(
+                    Reason.OVERSIZED, f"frame of {len(payload)} bytes > {lim.max_frame_bytes}"
+                )
+            try:
+                frame: RawStationFrame = STATION_FRAME_DECODER.decode(payload)
+            except msgspec.ValidationError as exc:
+                if payload.lstrip()[:1] != b"{":
+                    raise _RefusedError(Reason.NOT_AN_OBJECT, f"not a frame: {exc}") from exc
+                raise _RefusedError(Reason.NOT_A_FRAME, str(exc)) from exc
+            except msgspec.DecodeError as exc:
+                raise _RefusedError(Reason.MALFORMED_JSON, str(exc)) from exc
+            if not is_identifier(frame.station):
+                raise _RefusedError(Reason.NOT_A_FRAME, f"station {frame.station!r}")
+            _check_source("station", frame.station, station)
+            if len(frame.reports) > lim.max_frame_reports:
+                raise _RefusedError(
+                    Reason.TOO_MANY_REPORTS,
+                    f"{len(frame.reports)} reports > {lim.max_frame_reports}",
+                    frame.station,
+                )
+            if not frame.reports:
+                raise _RefusedError(Reason.NOT_A_FRAME, "no reports", frame.station)
+        except _RefusedError as exc:
+            if exc.source is None:
+                exc.source = station
+            return self._refuse("rssi", exc)
+        self.counters["accepted_frames"] += 1
+        return frame.reports
 
     # -- steps -----------------------------------------------------------------------------
 

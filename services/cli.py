@@ -401,6 +401,10 @@ def feed(
     duration: Annotated[float, typer.Option(min=1.0, help="Scenario seconds")] = 3600.0,
     seed: Annotated[int, typer.Option()] = 0,
     speed: Annotated[float, typer.Option(min=0.01, help="x real time")] = 1.0,
+    frame_ms: Annotated[
+        float,
+        typer.Option(min=0.0, help="A station's reports of this window in one frame (0: alone)"),
+    ] = 20.0,
     connect: ConnectOpt = None,
 ) -> None:
     """Simulated base stations and spot sensors, publishing on the bus in real time."""
@@ -413,7 +417,13 @@ def feed(
 
     async def main(bus: Any) -> None:
         sent = await run_feed(
-            s, bus, vehicles=vehicles, duration_s=duration, seed=seed, speed=speed
+            s,
+            bus,
+            vehicles=vehicles,
+            duration_s=duration,
+            seed=seed,
+            speed=speed,
+            frame_ms=frame_ms,
         )
         err.print(f"feed done: {dict(sent)}")
 

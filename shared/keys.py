@@ -3,8 +3,10 @@
 Every key lives under ``parkwise/<site>/``::
 
     field/rssi/<station>              RssiReport from a vehicle's base station (gateway input)
+    field/rssi-frame/<station>        StationFrame: several reports of one station at once
     field/occupancy/<sensor>          OccupancyReport from a spot sensor (gateway input)
-    meas/<shard>/<vehicle>            an accepted RssiReport; shard = shard_of(vehicle, n)
+    meas/<shard>                      MeasurementFrame: accepted reports of the shard's
+                                      vehicles (shard = shard_of(vehicle, n)), one a tick
     occupancy/<sensor>                an accepted occupancy report (OccupancyEntry)
     journal/<gateway>                 a gateway's journal head (JournalHead heartbeat)
     reject/<source>/<reason>          a refused field message; source is rssi or occupancy
@@ -71,6 +73,7 @@ __all__ = [
     "parse_occupancy_report",
     "parse_panel",
     "parse_reject",
+    "parse_rssi_frame",
     "parse_rssi_report",
     "parse_sim_truth",
     "parse_spot",
@@ -147,6 +150,14 @@ class SiteKeys:
         """Every station's RSSI reports."""
         return self._key("field", "rssi", "*")
 
+    def rssi_frame(self, station: str) -> str:
+        """Where a base station publishes a frame of several RSSI reports."""
+        return self._key("field", "rssi-frame", check_chunk(station, "station"))
+
+    def rssi_frames(self) -> str:
+        """Every station's RSSI frames."""
+        return self._key("field", "rssi-frame", "*")
+
     def occupancy_report(self, sensor: str) -> str:
         """Where a spot sensor's occupancy reports arrive."""
         return self._key("field", "occupancy", check_chunk(sensor, "sensor"))
@@ -162,20 +173,20 @@ class SiteKeys:
     # --- gateway output ---------------------------------------------------------------
 
     def measurement(self, vehicle: str, n_shards: int) -> str:
-        """Where the gateway publishes an accepted report of ``vehicle`` (its shard's key)."""
-        return self.measurement_in_shard(shard_of(vehicle, n_shards), vehicle)
+        """The measurement key of the tracking shard that owns ``vehicle``."""
+        return self.measurement_frame(shard_of(vehicle, n_shards))
 
-    def measurement_in_shard(self, shard: int, vehicle: str) -> str:
-        """The measurement key of ``vehicle`` in an explicit shard."""
-        return self._key("meas", _check_shard(shard), check_chunk(vehicle, "vehicle"))
+    def measurement_frame(self, shard: int) -> str:
+        """Where the gateway publishes the measurement frames of one tracking shard."""
+        return self._key("meas", _check_shard(shard))
 
     def shard_measurements(self, shard: int) -> str:
-        """What one tracking instance subscribes to: every vehicle of its shard."""
-        return self._key("meas", _check_shard(shard), "*")
+        """What one tracking instance subscribes to: its shard's measurement frames."""
+        return self.measurement_frame(shard)
 
     def measurements(self) -> str:
-        """Every measurement of every shard."""
-        return self._key("meas", "*", "*")
+        """Every measurement frame of every shard."""
+        return self._key("meas", "*")
 
     def occupancy_change(self, sensor: str) -> str:
         """Where the gateway publishes an accepted occupancy report of ``sensor``."""
@@ -355,7 +366,6 @@ class MeasKey(NamedTuple):
 
     site: str
     shard: int
-    vehicle: str
 
 
 class RejectKey(NamedTuple):
@@ -425,11 +435,11 @@ def _split(key: str, what: str, fixed: tuple[str | None, ...]) -> list[str]:
 
 
 def parse_meas(key: str) -> MeasKey:
-    """Take a measurement key back to ``(site, shard, vehicle)``."""
-    site, shard_text, vehicle = _split(key, "measurement", ("meas", None, None))
+    """Take a measurement key back to ``(site, shard)``."""
+    site, shard_text = _split(key, "measurement", ("meas", None))
     if not shard_text.isdigit() or str(int(shard_text)) != shard_text:
         raise KeySpaceError(f"shard {shard_text!r} is not a canonical non-negative int: {key!r}")
-    return MeasKey(site, int(shard_text), vehicle)
+    return MeasKey(site, int(shard_text))
 
 
 def parse_state_query(key: str) -> StateKey:
@@ -445,6 +455,11 @@ def parse_state_query(key: str) -> StateKey:
 def parse_rssi_report(key: str) -> StationKey:
     """Take a field RSSI key back to ``(site, station)``."""
     return StationKey(*_split(key, "rssi report", ("field", "rssi", None)))
+
+
+def parse_rssi_frame(key: str) -> StationKey:
+    """Take a field RSSI frame key back to ``(site, station)``."""
+    return StationKey(*_split(key, "rssi frame", ("field", "rssi-frame", None)))
 
 
 def parse_occupancy_report(key: str) -> SensorKey:

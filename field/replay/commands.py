@@ -202,6 +202,10 @@ def replay_command(
     wait: Annotated[
         float, typer.Option(min=0.0, help="Seconds to wait for subscribers before sending")
     ] = 5.0,
+    frame_ms: Annotated[
+        float,
+        typer.Option(min=0.0, help="A station's reports of this window in one frame (0: alone)"),
+    ] = 20.0,
     connect: ConnectOpt = None,
 ) -> None:
     """Publish a trace on the field keys as base stations and sensors would, paced."""
@@ -262,6 +266,7 @@ def replay_command(
                 wait_s=wait,
                 stop=stop,
                 progress=show,
+                frame_ms=frame_ms,
             )
 
     summary = _run_on_bus(_settings(connect), body)

@@ -1,8 +1,9 @@
 """The traffic recorder: a site's field input taken off the bus into a trace file.
 
 It subscribes to the site's ground truth (``sim/truth/*``) and field reports
-(``field/*/*``: RSSI per station, occupancy per sensor) and writes each message as a
-trace record (``field.simulator.trace``): ``t_ms`` is the arrival time since the
+(``field/*/*``: RSSI per station, alone or in station frames, occupancy per sensor) and
+writes each message as a trace record (each report of a station frame as its own ``rssi``
+record) (``field.simulator.trace``): ``t_ms`` is the arrival time since the
 recording started (``start_ms`` in the header, the wall clock then), ``kind`` follows
 the key, and the payload is the message as received (re-serialised compactly, so one
 record stays one line).
@@ -11,7 +12,8 @@ A recorder of field traffic must not die on garbage: a message that is not its k
 contract (``malformed_json``, ``not_an_object``, ``schema``), whose station, sensor or
 vehicle is not the one its key names (``source_mismatch``: a trace cannot represent
 it), larger than ``MAX_PAYLOAD_BYTES`` (``oversized``), or on a key outside the field
-key space (``unknown_key``) is not written but counted by reason in the summary.
+key space (``unknown_key``) is not written but counted by reason in the summary; a
+station frame that is not a ``StationFrame`` is skipped whole (``schema``).
 
 Writing streams through ``write_trace`` on a worker thread (the event loop only
 classifies and queues), into ``<out>.part`` renamed to ``<out>`` when the recording
@@ -38,7 +40,14 @@ from field.simulator.trace import CONTRACTS, make_header, write_trace
 from services.runtime.bus import Bus, Sample, Subscription
 from services.runtime.clock import wall_ms
 from shared.contracts import ContractError, validate
-from shared.keys import KeySpaceError, SiteKeys, parse_occupancy_report, parse_rssi_report
+from shared.frames import StationFrame
+from shared.keys import (
+    KeySpaceError,
+    SiteKeys,
+    parse_occupancy_report,
+    parse_rssi_frame,
+    parse_rssi_report,
+)
 
 __all__ = ["MAX_PAYLOAD_BYTES", "FieldClassifier", "RecordSummary", "record"]
 
@@ -55,7 +64,11 @@ class FieldClassifier:
 
     def kind_and_source(self, key: str) -> tuple[str, str] | None:
         """The record kind and source its key names; None if not a field or truth key."""
-        for kind, parse in (("rssi", parse_rssi_report), ("occupancy", parse_occupancy_report)):
+        for kind, parse in (
+            ("rssi", parse_rssi_report),
+            ("rssi-frame", parse_rssi_frame),
+            ("occupancy", parse_occupancy_report),
+        ):
             try:
                 site, source = parse(key)
             except KeySpaceError:
@@ -71,12 +84,32 @@ class FieldClassifier:
 
     def classify(self, key: str, payload: bytes) -> tuple[str, bytes] | str:
         """``(kind, compact JSON)`` for a message to record, else the reason it is not."""
+        out = self.records_of(key, payload)
+        if isinstance(out, str):
+            return out
+        if len(out) != 1:
+            return "schema"
+        return out[0]
+
+    def records_of(self, key: str, payload: bytes) -> list[tuple[str, bytes]] | str:
+        """The records of a message (several of a station frame), else why there are none."""
         found = self.kind_and_source(key)
         if found is None:
             return "unknown_key"
         if len(payload) > MAX_PAYLOAD_BYTES:
             return "oversized"
         kind, source = found
+        if kind == "rssi-frame":
+            try:
+                raw = orjson.loads(payload)
+                frame = validate(StationFrame, raw)
+            except orjson.JSONDecodeError:
+                return "malformed_json"
+            except ContractError as exc:
+                return exc.reason
+            if frame.station != source or any(r.station != source for r in frame.reports):
+                return "source_mismatch"
+            return [("rssi", orjson.dumps(r)) for r in raw["reports"]]
         try:
             raw = orjson.loads(payload)
             model: BaseModel = validate(CONTRACTS[kind], raw)
@@ -86,7 +119,7 @@ class FieldClassifier:
             return exc.reason
         if getattr(model, _SOURCE_FIELD[kind]) != source:
             return "source_mismatch"
-        return kind, orjson.dumps(raw)
+        return [(kind, orjson.dumps(raw))]
 
 
 @dataclass
@@ -173,13 +206,16 @@ async def record(
     def handle(sample: Sample) -> None:
         if count is not None and summary.records >= count:
             return
-        outcome = classifier.classify(sample.key, sample.payload)
+        outcome = classifier.records_of(sample.key, sample.payload)
         if isinstance(outcome, str):
             summary.skipped[outcome] += 1
             return
-        kind, body = outcome
-        handoff.put((int((time.monotonic() - t0) * 1000), kind, body))
-        summary.written[kind] += 1
+        t_ms = int((time.monotonic() - t0) * 1000)
+        for kind, body in outcome:
+            if count is not None and summary.records >= count:
+                break
+            handoff.put((t_ms, kind, body))
+            summary.written[kind] += 1
         if count is not None and summary.records >= count:
             stop.set()
 

@@ -2,7 +2,9 @@
 
 Each record goes where its device would publish it (``shared.keys``):
 
-- ``rssi``: ``rssi_report(payload.station)``, as the vehicle's base station;
+- ``rssi``: ``rssi_report(payload.station)``, as the vehicle's base station; or, when the
+  station has more than one report within ``frame_ms``, one station frame of them on
+  ``rssi_frame(station)`` (``field.frames.StationFrames``; ``frame_ms=0``: always alone);
 - ``occupancy``: ``occupancy_report(payload.sensor)``, as the spot sensor;
 - ``truth``: ``sim_truth(payload.vehicle)``, as the simulator publishes ground truth.
 
@@ -27,6 +29,7 @@ from pathlib import Path
 
 import orjson
 
+from field.frames import StationFrames
 from field.replay.schedule import (
     LoopPlan,
     Pacer,
@@ -90,6 +93,7 @@ class ReplaySummary:
     slips: int = 0
     stopped: bool = False
     no_subscriber: list[str] = field(default_factory=list)
+    rssi_frames: int = 0
 
     def as_dict(self) -> dict[str, object]:
         """The summary as plain JSON data."""
@@ -99,6 +103,7 @@ class ReplaySummary:
             "speed": self.speed,
             "sent": {kind: self.sent.get(kind, 0) for kind in ("rssi", "occupancy", "truth")},
             "records": sum(self.sent.values()),
+            "rssi_frames": self.rssi_frames,
             "loops": self.loops,
             "records_per_loop": self.records_per_loop,
             "duration_s": round(self.duration_s, 3),
@@ -148,6 +153,7 @@ async def replay(
     max_lag_s: float = 1.0,
     stop: asyncio.Event | None = None,
     progress: Callable[[ReplayProgress], None] | None = None,
+    frame_ms: float = 20.0,
 ) -> ReplaySummary:
     """Publish the trace ``loops`` times (None: until ``stop``); see the module doc."""
     if loops is not None and loops < 1:
@@ -169,6 +175,16 @@ async def replay(
     t0 = time.monotonic()
     pacer = Pacer(speed, t0, start_wall_ms, max_lag_s=max_lag_s)
     sent_total = 0
+    frames = StationFrames(bus, keys, frame_ms)
+
+    async def pause(wait: float) -> None:
+        """Sleep ``wait`` s (or until stopped); held reports go out when their window ends."""
+        due = frames.due_s()
+        wake = time.monotonic() + wait
+        if due is not None and due <= wake:
+            await _sleep_or_stop(stop, due - time.monotonic())
+            await frames.flush()
+        await _sleep_or_stop(stop, wake - time.monotonic())
 
     async def one_loop(loop: int) -> bool:
         """Send every record once; whether the loop ran to its end (not stopped)."""
@@ -178,7 +194,7 @@ async def replay(
             for t_ms, kind, payload in reader:
                 wait, stamp = pacer.due(loop_plan.offset_ms(loop, t_ms), time.monotonic())
                 if wait > 0:
-                    await _sleep_or_stop(stop, wait)
+                    await pause(wait)
                 elif sent_total % YIELD_EVERY == 0:
                     await asyncio.sleep(0)  # running late: still let signals and progress in
                 if stop.is_set():
@@ -187,7 +203,10 @@ async def replay(
                 seq = seq_of(payload)
                 fresh_seq = None if seq is None else loop_plan.seq(loop, kind, source, seq)
                 body = orjson.dumps(rewrite(payload, ts_ms=stamp, seq=fresh_seq))
-                await bus.publish(publish_key[kind](source), body)
+                if kind == "rssi":
+                    await frames.add(source, body)
+                else:
+                    await bus.publish(publish_key[kind](source), body)
                 summary.sent[kind] += 1
                 sent_total += 1
                 sent_in_loop += 1
@@ -202,7 +221,9 @@ async def replay(
             if not await one_loop(summary.loops):
                 break
             summary.loops += 1
+        await frames.flush()
     finally:
+        summary.rssi_frames = frames.frames
         summary.stopped = stop.is_set()
         summary.slips = pacer.slips
         summary.duration_s = time.monotonic() - t0

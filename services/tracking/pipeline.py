@@ -23,7 +23,8 @@ from services.tracking.localization.sparse import Readings
 from services.tracking.motion.base import MotionModel, Round
 from services.tracking.snapshot import PartState
 from shared.arrays import FloatArray, IntArray
-from shared.contracts import RssiReport, TrackEstimate
+from shared.contracts import TrackEstimate
+from shared.frames import RssiLike
 from shared.roads import RoadNetwork
 from shared.site import Site
 
@@ -55,7 +56,7 @@ class TrackPipeline:
 
     # -- positioning ---------------------------------------------------------------------
 
-    def readings(self, reports: Sequence[RssiReport]) -> Readings:
+    def readings(self, reports: Sequence[RssiLike]) -> Readings:
         """The heard readings of each report (sparse: a city has thousands of sensors)."""
         index = self.site.sensor_index
         counts = [len(r.readings) for r in reports]
@@ -75,7 +76,7 @@ class TrackPipeline:
 
     # -- tracking ------------------------------------------------------------------------
 
-    def step(self, reports: Sequence[RssiReport], now_ms: int | None = None) -> list[TrackEstimate]:
+    def step(self, reports: Sequence[RssiLike], now_ms: int | None = None) -> list[TrackEstimate]:
         """Apply a batch of reports; one estimate per processed report, in batch order.
 
         ``now_ms`` is the caller's clock when the batch arrived (a live service's wall
@@ -105,7 +106,7 @@ class TrackPipeline:
                     rec.offset_ms = now_ms - rec.last_ms
         return [e for e in out if e is not None]
 
-    def _round(self, reports: Sequence[RssiReport]) -> list[TrackEstimate | None]:
+    def _round(self, reports: Sequence[RssiLike]) -> list[TrackEstimate | None]:
         results: list[TrackEstimate | None] = [None] * len(reports)
         admitted: list[int] = []
         kinds: list[str] = []
@@ -149,7 +150,7 @@ class TrackPipeline:
         return results
 
     def _initiate(
-        self, reports: Sequence[RssiReport], fx: FixBatch, rows: IntArray
+        self, reports: Sequence[RssiLike], fx: FixBatch, rows: IntArray
     ) -> list[TrackRecord]:
         """Start (or restart) the tracks of ``reports`` on their fixes ``fx[rows]``."""
         for rep in reports:
@@ -171,7 +172,7 @@ class TrackPipeline:
         rec.slot = -1
 
     def _continue(
-        self, reports: Sequence[RssiReport], fx: FixBatch, rows: IntArray
+        self, reports: Sequence[RssiLike], fx: FixBatch, rows: IntArray
     ) -> list[TrackRecord]:
         """Correct the tracks of ``reports`` with their fixes ``fx[rows]``."""
         lc = self.lifecycle

@@ -2,21 +2,23 @@
 
 It wants the shards ``shards`` (of ``n_shards``) and owns each one it wins through
 liveliness (``services.tracking.ownership``): at most one instance tracks a shard, and the
-others stand by. An owner subscribes to ``.../meas/<shard>/*``, gathers the measurements
-that arrive within one tick (``tick_ms``, 20-50 ms, on a fixed grid of ticks) into one batch
-for the batched engine, and publishes one ``TrackEstimate`` per update on
-``.../track/<vehicle>``. Once a second it marks silent tracks coasting, publishes their
-predicted estimates, and deletes tracks silent past the deletion time. It declares the
+others stand by. An owner subscribes to ``.../meas/<shard>``, where the gateway publishes
+measurement frames (``shared.frames.MeasurementFrame``, each decoded in one pass with
+msgspec), gathers the reports of the frames that arrive within one tick (``tick_ms``,
+20-50 ms, on a fixed grid of ticks) into one batch for the batched engine, and publishes
+one ``TrackEstimate`` per update on ``.../track/<vehicle>``. Once a second it marks
+silent tracks coasting, publishes their predicted estimates, and deletes tracks silent
+past the deletion time. It declares the
 owner token ``.../alive/tracking/shard-<k>`` of each shard it owns, so that its ownership
-is visible to everyone on the bus. A malformed measurement is counted and skipped (the
-gateway should never let one through).
+is visible to everyone on the bus. A malformed frame, or a malformed report in a frame, is
+counted and skipped (the gateway should never let one through).
 
 Surviving a crash: every ``snapshot_ms`` an owner publishes each shard's tracker snapshot
 (``Tracker.snapshot``) on ``.../snapshot/tracking/shard-<k>`` and, given a ``state_dir``,
 writes it to a file there (atomically). A hot standby (``standby=True``) keeps the latest
-snapshot it received and the measurements of the shard of the last ``buffer_ms``. When it
+snapshot it received and the measurement frames of the shard of the last ``buffer_ms``. When it
 claims the shard it restores the newest snapshot it has (received, or from the file) and
-replays the buffered measurements that the snapshot does not hold (per vehicle, those
+replays the buffered reports that the snapshot does not hold (per vehicle, those
 stamped after the track's last applied report), so a crash loses no report that reached
 the standby. Without a standby, a restarted instance resumes from the file, unless the file
 is older than the track deletion time (its tracks would all be gone). A cold standby
@@ -39,6 +41,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import msgspec
+
 from services.runtime.bus import Bus, LivelinessEvent, Query, Sample, Subscription, Token
 from services.runtime.clock import wall_ms
 from services.tracking.ownership import Candidate, Claim
@@ -51,7 +55,8 @@ from services.tracking.snapshot import (
     write_snapshot,
 )
 from services.tracking.tracker import Tracker, TrackerConfig
-from shared.contracts import ContractError, RssiReport, decode, encode
+from shared.contracts import encode
+from shared.frames import RssiLike, meas_reports
 from shared.keys import KeySpaceError, SiteKeys, parse_candidate
 from shared.site import Site
 
@@ -120,16 +125,22 @@ class TrackingService:
 
     # -- tracking ------------------------------------------------------------------------
 
-    def _decode(self, samples: Sequence[Sample]) -> list[RssiReport]:
-        reports: list[RssiReport] = []
+    def _decode(self, samples: Sequence[Sample]) -> list[RssiLike]:
+        """The reports of measurement frames, in order; unusable frames and items counted."""
+        reports: list[RssiLike] = []
         for s in samples:
             try:
-                reports.append(decode(RssiReport, s.payload))
-            except ContractError as exc:
-                self.counters[f"bad_measurement_{exc.reason}"] += 1
+                got, bad = meas_reports(s.payload)
+            except msgspec.DecodeError:
+                self.counters["bad_measurement_frames"] += 1
+                continue
+            if bad:
+                self.counters["bad_measurements"] += bad
+            reports.extend(got)
+            self.counters["measurement_frames"] += 1
         return reports
 
-    async def _apply(self, tracker: Tracker, reports: Sequence[RssiReport]) -> int:
+    async def _apply(self, tracker: Tracker, reports: Sequence[RssiLike]) -> int:
         if not reports:
             return 0
         estimates = tracker.step(reports, self.clock_ms())
@@ -140,7 +151,7 @@ class TrackingService:
         return len(estimates)
 
     async def step(self, shard: int, samples: Sequence[Sample]) -> int:
-        """Apply one tick's measurements of an owned shard; returns the estimates published."""
+        """Apply one tick's measurement frames of an owned shard; the estimates published."""
         tracker = self._shards[shard].tracker
         if tracker is None:
             raise RuntimeError(f"shard {shard} is not owned")

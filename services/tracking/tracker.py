@@ -17,7 +17,7 @@ from __future__ import annotations
 import zlib
 from collections import Counter
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -39,6 +39,7 @@ from services.tracking.pipeline import TrackPipeline
 from services.tracking.snapshot import PartState, SnapshotError, pack_state, unpack_state
 from shared.arrays import FloatArray
 from shared.contracts import RssiReport, TrackEstimate
+from shared.frames import RssiLike
 from shared.roads import RoadNetwork
 from shared.site import Channel, Site
 
@@ -113,7 +114,7 @@ class Tracker:
         p0 = np.full(len(self.site.sensors), channel.p0_dbm) if p0_dbm is None else p0_dbm
         self.pipeline.channel = ChannelParams.of(channel, p0)
 
-    def readings(self, reports: Sequence[RssiReport]) -> Readings:
+    def readings(self, reports: Sequence[RssiLike]) -> Readings:
         """The heard readings of each report (sparse); unknown sensors are counted."""
         return self.pipeline.readings(reports)
 
@@ -123,13 +124,14 @@ class Tracker:
 
     # -- tracking ------------------------------------------------------------------------
 
-    def step(self, reports: Sequence[RssiReport], now_ms: int | None = None) -> list[TrackEstimate]:
+    def step(self, reports: Sequence[RssiLike], now_ms: int | None = None) -> list[TrackEstimate]:
         """Apply a batch of reports; one estimate per processed report, in batch order.
 
         ``now_ms``: the caller's clock when the batch arrived (``TrackPipeline.step``).
         """
         if self.calibration is not None:
-            refit = self.calibration.observe(reports)
+            # the scheduler reads only what RssiLike has of a report
+            refit = self.calibration.observe(cast("Sequence[RssiReport]", reports))
             if refit is not None:
                 self.counters["calibration_refits"] += 1
                 if refit.fit is not None:

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from shared import contracts, replies
+from shared import contracts, frames, replies
 from shared.contracts import (
     ContractError,
     GroundTruth,
@@ -36,6 +36,9 @@ CONTRACTS = [
     contracts.OccupancyEntry,
     contracts.JournalHead,
     contracts.JournalPage,
+    # frames
+    frames.StationFrame,
+    frames.MeasurementFrame,
     # query replies
     replies.Refusal,
     replies.SpotItem,

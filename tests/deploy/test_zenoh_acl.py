@@ -196,8 +196,10 @@ CASES = [
     # user, permitted put, forbidden put (a key another role owns)
     ("station", KEYS.rssi_report("obu-1"), KEYS.track("car-1")),
     ("station", KEYS.occupancy_report("S01"), KEYS.occupancy_change("S01")),
-    ("station", KEYS.sim_truth("car-1"), KEYS.measurement_in_shard(0, "car-1")),
-    ("gateway", KEYS.measurement_in_shard(0, "car-1"), KEYS.rssi_report("obu-1")),
+    ("station", KEYS.sim_truth("car-1"), KEYS.measurement_frame(0)),
+    ("station", KEYS.rssi_frame("obu-1"), KEYS.measurement_frame(0)),
+    ("gateway", KEYS.measurement_frame(0), KEYS.rssi_report("obu-1")),
+    ("gateway", KEYS.measurement_frame(1), KEYS.rssi_frame("obu-1")),
     ("gateway", KEYS.occupancy_change("S01"), KEYS.spot("A01")),
     ("gateway", KEYS.reject("rssi", "schema"), KEYS.track("car-1")),
     ("gateway", KEYS.journal_head("0"), KEYS.zone("Z1")),

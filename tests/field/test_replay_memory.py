@@ -7,6 +7,7 @@ replayed report is accepted" is checked against the real validation, not a copy.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 from collections import Counter
 from pathlib import Path
 
@@ -20,7 +21,8 @@ from field.simulator.trace import TraceError, read_trace
 from gateway.service import GatewayService
 from services.runtime.bus import MemoryBus, MemoryNetwork
 from shared.contracts import GroundTruth, OccupancyReport, RssiReport, decode
-from shared.keys import SiteKeys, parse_rssi_report
+from shared.frames import MeasurementFrame, StationFrame, station_frame
+from shared.keys import SiteKeys, parse_rssi_frame, parse_rssi_report
 from shared.site import Site
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -53,13 +55,19 @@ def test_two_loops_land_on_the_field_keys_and_the_gateway_accepts_all(
         summary = await replay(field, plan, speed=200.0, loops=2, progress=seen.append)
         await asyncio.sleep(0)
         gw_task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await gw_task  # its last measurement frames go out as it stops
         assert summary.loops == 2 and not summary.stopped and summary.no_subscriber == []
         assert dict(summary.sent) == {k: 2 * n for k, n in counts.items()}
         assert seen[-1] == ReplayProgress(1, plan.scan.records, 2 * plan.scan.records)
         assert gateway.counters["accepted_rssi"] == 2 * counts["rssi"]
         assert gateway.counters["accepted_occupancy"] == 2 * counts["occupancy"]
         assert rejects.pending == 0
-        assert meas.pending == 2 * counts["rssi"]
+        n_meas = 0
+        while (frame := meas.get_nowait()) is not None:
+            n_meas += len(decode(MeasurementFrame, frame.payload).reports)
+        assert n_meas == 2 * counts["rssi"]
+        assert summary.rssi_frames > 0  # at 200x, a station's reports share windows
         by_station: dict[str, list[int]] = {}
         kinds: Counter[str] = Counter()
         while (sample := raw.get_nowait()) is not None:
@@ -68,6 +76,14 @@ def test_two_loops_land_on_the_field_keys_and_the_gateway_accepts_all(
                 assert parse_rssi_report(sample.key).station == report.station
                 by_station.setdefault(report.station, []).append(report.seq)
                 kinds["rssi"] += 1
+            elif "/field/rssi-frame/" in sample.key:
+                frame = decode(StationFrame, sample.payload)
+                assert parse_rssi_frame(sample.key).station == frame.station
+                assert len(frame.reports) > 1
+                for report in frame.reports:
+                    assert report.station == frame.station
+                    by_station.setdefault(report.station, []).append(report.seq)
+                    kinds["rssi"] += 1
             elif "/field/occupancy/" in sample.key:
                 assert decode(OccupancyReport, sample.payload).sensor in sample.key
                 kinds["occupancy"] += 1
@@ -93,7 +109,9 @@ def test_a_looping_replay_stops_on_the_event_with_its_summary(trace: Path) -> No
             if p.loop == 2:
                 stop.set()
 
-        summary = await replay(bus, plan, speed=500.0, loops=None, stop=stop, progress=progress)
+        summary = await replay(
+            bus, plan, speed=500.0, loops=None, stop=stop, progress=progress, frame_ms=0
+        )
         assert summary.stopped and summary.loops == 2
         assert sub.pending == sum(summary.sent[k] for k in ("rssi", "occupancy"))
 
@@ -110,7 +128,7 @@ def test_site_override_and_missing_subscribers(trace: Path) -> None:
         assert summary.site == "elsewhere"
         assert summary.no_subscriber == ["rssi", "occupancy", "truth"]
         sub = bus.subscribe(other.field_reports(), queue_size=100_000)
-        summary = await replay(bus, plan, speed=1000.0, site="elsewhere", wait_s=1.0)
+        summary = await replay(bus, plan, speed=1000.0, site="elsewhere", wait_s=1.0, frame_ms=0)
         assert summary.no_subscriber == ["truth"]
         assert sub.pending == plan.scan.counts["rssi"] + plan.scan.counts["occupancy"]
 
@@ -177,6 +195,19 @@ def test_the_classifier_keeps_the_contract_and_names_the_rest(
         assert outcome == expected
 
 
+def test_the_classifier_takes_a_station_frame_as_one_record_a_report() -> None:
+    c = FieldClassifier("uab-campus")
+    reports = [orjson.dumps({**GOOD_RSSI, "seq": n}) for n in (3, 4, 5)]
+    frame = station_frame("obu-1", reports)
+    got = c.records_of(KEYS.rssi_frame("obu-1"), frame)
+    assert got == [("rssi", orjson.dumps(orjson.loads(r))) for r in reports]
+    assert c.records_of(KEYS.rssi_frame("obu-2"), frame) == "source_mismatch"
+    other = station_frame("obu-1", [reports[0], orjson.dumps({**GOOD_RSSI, "station": "x"})])
+    assert c.records_of(KEYS.rssi_frame("obu-1"), other) == "source_mismatch"
+    assert c.records_of(KEYS.rssi_frame("obu-1"), frame[:-1]) == "malformed_json"
+    assert c.records_of(KEYS.rssi_frame("obu-1"), b'{"v": 1, "station": "obu-1"}') == "schema"
+
+
 def test_the_recorder_writes_what_the_replayer_sends_and_counts_garbage(
     trace: Path, tmp_path: Path
 ) -> None:
@@ -195,7 +226,7 @@ def test_the_recorder_writes_what_the_replayer_sends_and_counts_garbage(
         await ready.wait()
         await field.publish(KEYS.rssi_report("obu-1"), b"{garbage")
         await field.publish(KEYS.occupancy_report("S01"), b'{"v": 1}')
-        summary_replay = await replay(field, plan, speed=1000.0)
+        summary_replay = await replay(field, plan, speed=1000.0, frame_ms=0)
         summary = await asyncio.wait_for(recording, 10)
         assert summary.records == plan.scan.records == sum(summary_replay.sent.values())
         assert summary.skipped == Counter({"malformed_json": 1, "schema": 1})

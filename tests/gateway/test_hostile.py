@@ -39,7 +39,15 @@ ROOT = Path(__file__).resolve().parents[2]
 NOW = 1_765_533_600_000
 
 
-def _check(v: FieldValidator, kind: str, source: str, payload: bytes) -> object:
+def _check(
+    v: FieldValidator, kind: str, source: str, payload: bytes, frame: bool = False
+) -> object:
+    if frame:  # a whole frame: its refusal, else each item's outcome in turn (the first bad)
+        items = v.check_frame(payload, source)
+        if isinstance(items, Refusal):
+            return items
+        outs = [v.check_rssi(bytes(i), NOW, source) for i in items]
+        return next((o for o in outs if isinstance(o, Refusal)), outs[-1])
     if kind == "rssi":
         return v.check_rssi(payload, NOW, source)
     return v.check_occupancy(payload, NOW, source)
@@ -57,7 +65,7 @@ def _refusals(site: Site, items: list[Hostile]) -> list[tuple[str, str, object]]
     for item in items:
         if item.derive:
             item = derive(item, traffic.base(item.kind), rng)
-        out = _check(v, item.kind, item.source, item.payload)
+        out = _check(v, item.kind, item.source, item.payload, item.frame)
         if not isinstance(out, Refusal) or out.reason != item.expected:
             wrong.append((item.name, str(item.expected), out))
     # nothing refused above left a trace: the next valid reports still pass
@@ -94,7 +102,7 @@ def _outcomes(v: FieldValidator, items: list[Hostile], sent: list[Accepted]) -> 
         r = _check(v, acc.kind, acc.source, acc.payload)
         out.append(("refused", r.reason, r.detail) if isinstance(r, Refusal) else "accepted")
     for item in items:
-        r = _check(v, item.kind, item.source, item.payload)
+        r = _check(v, item.kind, item.source, item.payload, item.frame)
         out.append(("refused", r.reason, r.detail) if isinstance(r, Refusal) else "accepted")
     return out
 

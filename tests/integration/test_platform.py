@@ -27,6 +27,7 @@ from bench.accuracy import field_data
 from services.runtime.bus import BusSettings
 from services.runtime.bus.zenoh_bus import ZenohBus
 from shared.contracts import Reject, TrackEstimate, decode, encode
+from shared.frames import station_frame
 from shared.keys import SiteKeys
 from shared.site import load_site
 
@@ -174,6 +175,92 @@ def test_reports_in_tracks_out_bad_input_refused(platform: str) -> None:
         assert reasons == Counter(
             {"malformed_json": 2, "schema": 1, "unknown_sensor": 1, "oversized": 1, "duplicate": 1}
         ), reasons
+
+    asyncio.run(scenario())
+
+
+def test_station_frames_in_each_bad_report_refused_alone_positions_out(platform: str) -> None:
+    """A base station's frames of six vehicles' reports, bad ones among them: every good
+    report gets its position, every bad one its refusal, a bad frame one refusal."""
+    drives = field_data(SITE, 10.0, range(310, 316))
+
+    async def scenario() -> None:
+        bus = await ZenohBus.open(BusSettings(connect=[platform]))
+        try:
+            tracks = bus.subscribe(KEYS.tracks(), queue_size=10_000)
+            rejects = bus.subscribe(KEYS.rejects(), queue_size=10_000)
+            alive = bus.watch_liveliness(KEYS.alive_watch("tracking"))
+            shards = set()
+            async with asyncio.timeout(20):
+                while len(shards) < 2:
+                    ev = await alive.recv()
+                    if ev.alive:
+                        shards.add(ev.key.rsplit("/", 1)[1])
+            key = KEYS.rssi_frame("hub-1")
+            assert await bus.wait_for_subscribers(key, timeout_s=20)
+            t0 = time.time_ns() // 1_000_000 - 25_000
+            steps = drives.reports(SITE, prefix="car", t0_ms=t0 - 1_765_533_600_000)
+            sent_items = good = 0
+            last: list[bytes] = []
+            for k, step in enumerate(steps[:20]):
+                items = [
+                    encode(
+                        rep.model_copy(
+                            update={"station": "hub-1", "seq": 100 * k + r, "ts_ms": t0 + 1000 * k}
+                        )
+                    )
+                    for r, rep in enumerate(step)
+                ]
+                good += len(items)
+                bad = {
+                    2: [items[0].replace(b'"S', b'"X', 1)],  # unknown sensor
+                    4: [b'{"v": 1, "station": "hub-1", "seq": "1"}'],  # schema
+                    6: [last[1]] if last else [],  # duplicate of the frame before
+                    8: [items[2].replace(b'"hub-1"', b'"hub-2"')],  # another station's
+                }.get(k, [])
+                payload = station_frame("hub-1", [*items[:3], *bad, *items[3:]])
+                sent_items += len(items) + len(bad)
+                await bus.publish(key, payload)
+                last = items
+                await asyncio.sleep(0.05)
+            # frames refused whole: another station's on this key, and broken JSON
+            await bus.publish(key, station_frame("hub-2", last))
+            await bus.publish(key, station_frame("hub-1", last)[:-2])
+            estimates: list[TrackEstimate] = []
+            async with asyncio.timeout(20):
+                while len(estimates) < good:
+                    est = decode(TrackEstimate, (await tracks.recv()).payload)
+                    if est.status != "coasting":
+                        estimates.append(est)
+            refused: list[Reject] = []
+            async with asyncio.timeout(10):
+                while len(refused) < 6:
+                    refused.append(decode(Reject, (await rejects.recv()).payload))
+            await asyncio.sleep(0.5)
+            while (extra := tracks.get_nowait()) is not None:
+                assert decode(TrackEstimate, extra.payload).status == "coasting"
+            assert rejects.get_nowait() is None
+        finally:
+            await bus.close()
+        assert sent_items - len(estimates) == 4  # the four bad items, nothing else
+        per_report = Counter((e.vehicle, e.ts_ms) for e in estimates)
+        assert set(per_report.values()) == {1} and len(per_report) == good
+        errors = []
+        for e in estimates:
+            r = int(e.vehicle.split("-")[1])
+            k = (e.ts_ms - t0) // 1000
+            errors.append(np.hypot(e.x_m - drives.truth[r, k, 0], e.y_m - drives.truth[r, k, 1]))
+        assert np.mean(errors) < 3.0, np.mean(errors)
+        assert Counter(r.reason for r in refused) == Counter(
+            {
+                "unknown_sensor": 1,
+                "schema": 1,
+                "duplicate": 1,
+                "source_mismatch": 2,
+                "malformed_json": 1,
+            }
+        )
+        assert all(r.key == key and r.kind == "rssi" for r in refused)
 
     asyncio.run(scenario())
 

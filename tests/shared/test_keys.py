@@ -25,9 +25,12 @@ def test_layout_is_the_documented_one() -> None:
     k = SITE
     assert k.rssi_report("obu-17") == "parkwise/uab-campus/field/rssi/obu-17"
     assert k.occupancy_report("S01") == "parkwise/uab-campus/field/occupancy/S01"
-    assert k.measurement_in_shard(3, "car-17") == "parkwise/uab-campus/meas/3/car-17"
-    assert k.measurement("car-17", 4) == "parkwise/uab-campus/meas/3/car-17"
-    assert k.shard_measurements(3) == "parkwise/uab-campus/meas/3/*"
+    assert k.rssi_frame("obu-17") == "parkwise/uab-campus/field/rssi-frame/obu-17"
+    assert k.rssi_frames() == "parkwise/uab-campus/field/rssi-frame/*"
+    assert k.measurement_frame(3) == "parkwise/uab-campus/meas/3"
+    assert k.measurement("car-17", 4) == "parkwise/uab-campus/meas/3"
+    assert k.shard_measurements(3) == "parkwise/uab-campus/meas/3"
+    assert k.measurements() == "parkwise/uab-campus/meas/*"
     assert k.occupancy_change("S01") == "parkwise/uab-campus/occupancy/S01"
     assert k.reject("rssi", "unknown_sensor") == "parkwise/uab-campus/reject/rssi/unknown_sensor"
     assert k.track("car-17") == "parkwise/uab-campus/track/car-17"
@@ -45,8 +48,9 @@ def test_layout_is_the_documented_one() -> None:
 def _all_keys(k: SiteKeys, a: str, b: str, shard: int) -> list[str]:
     return [
         k.rssi_report(a),
+        k.rssi_frame(a),
         k.occupancy_report(a),
-        k.measurement_in_shard(shard, a),
+        k.measurement_frame(shard),
         k.occupancy_change(a),
         k.reject(a, b),
         k.track(a),
@@ -65,6 +69,7 @@ def _all_subscriptions(k: SiteKeys, a: str, shard: int) -> list[str]:
     return [
         k.everything(),
         k.rssi_reports(),
+        k.rssi_frames(),
         k.occupancy_reports(),
         k.field_reports(),
         k.shard_measurements(shard),
@@ -100,9 +105,13 @@ def test_subscriptions_match_their_keys(site: str, a: str, b: str, shard: int) -
     k = SiteKeys(site)
     assert intersects(k.rssi_reports(), k.rssi_report(a))
     assert intersects(k.field_reports(), k.occupancy_report(a))
-    assert intersects(k.shard_measurements(shard), k.measurement_in_shard(shard, a))
-    assert not intersects(k.shard_measurements(shard + 1), k.measurement_in_shard(shard, a))
-    assert intersects(k.measurements(), k.measurement_in_shard(shard, a))
+    assert intersects(k.field_reports(), k.rssi_frame(a))
+    assert intersects(k.rssi_frames(), k.rssi_frame(a))
+    assert not intersects(k.rssi_reports(), k.rssi_frame(a))
+    assert not intersects(k.rssi_frames(), k.rssi_report(a))
+    assert intersects(k.shard_measurements(shard), k.measurement_frame(shard))
+    assert not intersects(k.shard_measurements(shard + 1), k.measurement_frame(shard))
+    assert intersects(k.measurements(), k.measurement_frame(shard))
     assert intersects(k.rejects(), k.reject(a, b))
     assert intersects(k.rejects(a), k.reject(a, b))
     assert intersects(k.alive_watch(a), k.alive(a, b))
@@ -118,7 +127,8 @@ def test_parsers_take_keys_back_to_their_parts(site: str, a: str, b: str, shard:
     k = SiteKeys(site)
     assert keys.parse_rssi_report(k.rssi_report(a)) == (site, a)
     assert keys.parse_occupancy_report(k.occupancy_report(a)) == (site, a)
-    assert keys.parse_meas(k.measurement_in_shard(shard, a)) == (site, shard, a)
+    assert keys.parse_rssi_frame(k.rssi_frame(a)) == (site, a)
+    assert keys.parse_meas(k.measurement_frame(shard)) == (site, shard)
     assert keys.parse_occupancy_change(k.occupancy_change(a)) == (site, a)
     assert keys.parse_reject(k.reject(a, b)) == (site, a, b)
     assert keys.parse_track(k.track(a)) == (site, a)
@@ -129,7 +139,7 @@ def test_parsers_take_keys_back_to_their_parts(site: str, a: str, b: str, shard:
     assert keys.parse_state_query(k.state(a)) == (site, a, None)
     assert keys.parse_state_query(k.state(a, b)) == (site, a, b)
     parsed = keys.parse_meas(k.measurement(a, 7))
-    assert parsed.shard == shard_of(a, 7) and parsed.vehicle == a and parsed.site == site
+    assert parsed.shard == shard_of(a, 7) and parsed.site == site
 
 
 @pytest.mark.parametrize(
@@ -165,12 +175,16 @@ def test_refusal_names_the_chunk_and_the_characters() -> None:
 @pytest.mark.parametrize(
     ("parser", "key"),
     [
-        (keys.parse_meas, "parkwise/s/meas/03/car-1"),
-        (keys.parse_meas, "parkwise/s/meas/-1/car-1"),
-        (keys.parse_meas, "parkwise/s/meas/x/car-1"),
-        (keys.parse_meas, "parkwise/s/meas/1"),
-        (keys.parse_meas, "parkwise/s/meas/1/car-1/extra"),
-        (keys.parse_meas, "other/s/meas/1/car-1"),
+        (keys.parse_meas, "parkwise/s/meas/03"),
+        (keys.parse_meas, "parkwise/s/meas/-1"),
+        (keys.parse_meas, "parkwise/s/meas/x"),
+        (keys.parse_meas, "parkwise/s/meas"),
+        (keys.parse_meas, "parkwise/s/meas/1/car-1"),
+        (keys.parse_meas, "other/s/meas/1"),
+        (keys.parse_rssi_frame, "parkwise/s/field/rssi/obu-1"),
+        (keys.parse_rssi_frame, "parkwise/s/field/rssi-frame/*"),
+        (keys.parse_rssi_frame, "parkwise/s/field/rssi-frame/obu-1/x"),
+        (keys.parse_rssi_report, "parkwise/s/field/rssi-frame/obu-1"),
         (keys.parse_meas, "parkwise/s/track/car-1"),
         (keys.parse_track, "parkwise/s/track/*"),
         (keys.parse_track, "parkwise/s/track/"),

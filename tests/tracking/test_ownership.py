@@ -20,6 +20,7 @@ from services.tracking.settings import TrackingSettings
 from services.tracking.snapshot import snapshot_path
 from services.tracking.tracker import TrackerConfig
 from shared.contracts import TrackEstimate, decode, encode
+from shared.frames import meas_frame
 from shared.keys import SiteKeys
 from shared.site import Site
 
@@ -115,8 +116,8 @@ class _Field:
 
     async def feed(self, first: int, stop: int, pause_s: float = 0.03) -> None:
         for step in self.steps[first:stop]:
-            for rep in step:
-                await self.bus.publish(self.keys.measurement(rep.vehicle, 1), encode(rep))
+            frame = meas_frame("test", [encode(rep) for rep in step])
+            await self.bus.publish(self.keys.measurement_frame(0), frame)
             await asyncio.sleep(pause_s)
 
     def collect(self) -> list[TrackEstimate]:

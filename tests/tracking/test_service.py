@@ -13,6 +13,7 @@ from services.tracking.service import TrackingService
 from services.tracking.settings import TrackingSettings
 from services.tracking.tracker import TrackerConfig
 from shared.contracts import TrackEstimate, decode, encode
+from shared.frames import meas_frame
 from shared.keys import SiteKeys, shard_of
 from shared.site import Site
 
@@ -40,9 +41,10 @@ def test_tracks_its_shard_only_and_publishes_estimates(site: Site) -> None:
         assert 0 < len(mine) < 6
         sent = 0
         for step in steps[:15]:
-            for rep in step:
-                await feeder.publish(keys.measurement(rep.vehicle, 2), encode(rep))
-                sent += rep.vehicle in mine
+            for k in range(2):  # one measurement frame a shard a step
+                items = [encode(r) for r in step if shard_of(r.vehicle, 2) == k]
+                await feeder.publish(keys.measurement_frame(k), meas_frame("test", items))
+            sent += sum(rep.vehicle in mine for rep in step)
             await asyncio.sleep(0.03)
         got = [
             decode(TrackEstimate, (await asyncio.wait_for(tracks.recv(), 2)).payload)
@@ -64,3 +66,26 @@ def test_tracks_its_shard_only_and_publishes_estimates(site: Site) -> None:
         assert svc.counters["estimates"] == sent
 
     asyncio.run(scenario())
+
+
+def test_measurement_frames_decode_in_one_pass_and_bad_ones_are_counted(site: Site) -> None:
+    from services.runtime.bus import Sample
+
+    svc = TrackingService(
+        site,
+        MemoryBus(MemoryNetwork()),
+        TrackingSettings(shard=[0], shards=1),
+        config=TrackerConfig(self_calibrate=False),
+    )
+    drives = field_data(site, 4.0, range(40, 43))
+    steps = drives.reports(site, prefix="v")
+    key = SiteKeys(site.id).measurement_frame(0)
+    frames = [Sample(key, meas_frame("0", [encode(r) for r in step])) for step in steps[:3]]
+    frames.insert(1, Sample(key, b"{not a frame"))
+    frames.insert(2, Sample(key, meas_frame("0", [encode(steps[3][0]), b'{"v": 1}'])))
+    got = svc._decode(frames)
+    want = [r for step in steps[:3] for r in step]
+    want.insert(len(steps[0]), steps[3][0])
+    assert [(r.vehicle, r.ts_ms, r.seq) for r in got] == [(r.vehicle, r.ts_ms, r.seq) for r in want]
+    assert svc.counters["measurement_frames"] == 4
+    assert svc.counters["bad_measurement_frames"] == 1 and svc.counters["bad_measurements"] == 1

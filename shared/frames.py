@@ -1,0 +1,240 @@
+"""Frame contracts: many RSSI reports in one bus message, on the hot path.
+
+Two frames, both versioned (``v``) and both carrying ``RssiReport`` items unchanged:
+
+- ``StationFrame``, from a base station on ``field/rssi-frame/<station>``: the reports it
+  collected in a short window. The gateway checks the frame itself (size, JSON, shape,
+  ``max_frame_reports``, the station of its key), then every item exactly as a single
+  report on ``field/rssi/<station>``: a bad item is refused alone, the others go on.
+- ``MeasurementFrame``, from a gateway on ``meas/<shard>``: the accepted reports of one
+  tracking shard of one short tick, each item the bytes the gateway accepted.
+
+The pydantic models are the contracts (their JSON Schema is what firmware and consumers
+are written against); the msgspec structs are the one-pass decoders of the hot path:
+``RawStationFrame`` leaves every item undecoded (``msgspec.Raw``) for the gateway to
+validate on its own, ``MeasFrame`` decodes a measurement frame and its reports at once.
+``AcceptedRssi`` is an accepted report as a struct; it has every attribute the tracker
+reads (``RssiLike``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Sequence
+from typing import Annotated, Literal, Protocol
+
+import msgspec
+import orjson
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic.config import JsonDict
+
+from shared.contracts import RssiReport
+from shared.ids import Identifier
+
+__all__ = [
+    "FRAME_VERSION",
+    "AcceptedReading",
+    "AcceptedRssi",
+    "MeasFrame",
+    "MeasurementFrame",
+    "RawStationFrame",
+    "ReadingLike",
+    "RssiLike",
+    "StationFrame",
+    "decode_meas_frame",
+    "join_frame",
+    "meas_frame",
+    "meas_frame_head",
+    "meas_reports",
+    "station_frame",
+]
+
+FRAME_VERSION = 1
+
+
+class _Frame(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=False, allow_inf_nan=False)
+
+    @field_validator("v", mode="before", check_fields=False)
+    @classmethod
+    def _version_is_an_integer(cls, value: object) -> object:
+        if type(value) is not int:
+            raise ValueError("v must be the integer 1")
+        return value
+
+
+_EXAMPLE_REPORT: JsonDict = {
+    "v": 1,
+    "station": "obu-17",
+    "vehicle": "car-17",
+    "seq": 42,
+    "ts_ms": 1765533600123,
+    "readings": [{"sensor": "S01", "rssi_dbm": -67.5}],
+}
+
+
+class StationFrame(_Frame):
+    """What one base station collected in a short window, published as one message."""
+
+    v: Literal[1] = 1
+    station: Identifier
+    reports: tuple[RssiReport, ...] = Field(min_length=1, max_length=4096)
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "v": 1,
+                    "station": "obu-17",
+                    "reports": [_EXAMPLE_REPORT, {**_EXAMPLE_REPORT, "seq": 43}],
+                }
+            ]
+        }
+    )
+
+
+class MeasurementFrame(_Frame):
+    """The reports a gateway accepted for one tracking shard in one tick."""
+
+    v: Literal[1] = 1
+    gateway: Identifier
+    reports: tuple[RssiReport, ...] = Field(min_length=1)
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [{"v": 1, "gateway": "0", "reports": [_EXAMPLE_REPORT]}],
+        }
+    )
+
+
+# --- the hot path: msgspec structs ------------------------------------------------------
+
+# shared.contracts.Identifier, checked on the gateway's fast path for the station and the
+# vehicle (a sensor id is checked against the site, whose ids are identifiers)
+_Str64 = Annotated[str, msgspec.Meta(min_length=1, max_length=64)]
+
+
+class ReadingLike(Protocol):
+    """What the tracker reads of one reading."""
+
+    @property
+    def sensor(self) -> str: ...
+
+    @property
+    def rssi_dbm(self) -> float: ...
+
+
+class RssiLike(Protocol):
+    """What the tracker reads of one report (``RssiReport`` and ``AcceptedRssi`` have it)."""
+
+    @property
+    def station(self) -> str: ...
+
+    @property
+    def vehicle(self) -> str: ...
+
+    @property
+    def seq(self) -> int: ...
+
+    @property
+    def ts_ms(self) -> int: ...
+
+    @property
+    def readings(self) -> Sequence[ReadingLike]: ...
+
+
+class AcceptedReading(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """One reading of an accepted RSSI report."""
+
+    sensor: _Str64
+    rssi_dbm: float
+
+
+class AcceptedRssi(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """An accepted RSSI report: the fields of ``RssiReport``, checked, without a model."""
+
+    station: _Str64
+    vehicle: _Str64
+    seq: Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1)]
+    ts_ms: Annotated[int, msgspec.Meta(ge=0, le=2**53 - 1)]
+    readings: Annotated[tuple[AcceptedReading, ...], msgspec.Meta(max_length=4096)]
+    v: Literal[1] = 1
+
+    @classmethod
+    def of(cls, report: RssiReport) -> AcceptedRssi:
+        return cls(
+            report.station,
+            report.vehicle,
+            report.seq,
+            report.ts_ms,
+            tuple(AcceptedReading(r.sensor, float(r.rssi_dbm)) for r in report.readings),
+            report.v,
+        )
+
+
+class RawStationFrame(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """A station frame with its items left undecoded, each validated on its own."""
+
+    v: Literal[1]
+    station: _Str64
+    reports: list[msgspec.Raw]
+
+
+class MeasFrame(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """A measurement frame decoded in one pass, its reports as structs."""
+
+    v: Literal[1]
+    gateway: _Str64
+    reports: list[AcceptedRssi]
+
+
+class _RawMeasFrame(msgspec.Struct, frozen=True):
+    reports: list[msgspec.Raw]
+
+
+STATION_FRAME_DECODER = msgspec.json.Decoder(RawStationFrame)
+_MEAS_FRAME_DECODER = msgspec.json.Decoder(MeasFrame)
+_RAW_MEAS_DECODER = msgspec.json.Decoder(_RawMeasFrame)
+_RSSI_DECODER = msgspec.json.Decoder(AcceptedRssi)
+
+
+def decode_meas_frame(payload: bytes) -> MeasFrame:
+    """A measurement frame and its reports (``msgspec.DecodeError`` if it is not one)."""
+    return _MEAS_FRAME_DECODER.decode(payload)
+
+
+def meas_reports(payload: bytes) -> tuple[list[AcceptedRssi], int]:
+    """The reports of a measurement frame and how many of its items were unusable.
+
+    One pass when the frame is sound (always, from a gateway); otherwise item by item, so
+    that one bad item costs only itself. ``msgspec.DecodeError`` if it is not a frame.
+    """
+    try:
+        return _MEAS_FRAME_DECODER.decode(payload).reports, 0
+    except msgspec.DecodeError:
+        raw = _RAW_MEAS_DECODER.decode(payload)
+    good: list[AcceptedRssi] = []
+    for item in raw.reports:
+        with contextlib.suppress(msgspec.DecodeError):
+            good.append(_RSSI_DECODER.decode(item))
+    return good, len(raw.reports) - len(good)
+
+
+def join_frame(head: bytes, items: Sequence[bytes]) -> bytes:
+    """``{<head>,"reports":[<item>,...]}``: items already JSON, joined as they are."""
+    return b"{" + head + b',"reports":[' + b",".join(items) + b"]}"
+
+
+def meas_frame_head(gateway: str) -> bytes:
+    """The fields of a measurement frame before its reports."""
+    return b'"v":1,"gateway":' + orjson.dumps(gateway)
+
+
+def meas_frame(gateway: str, items: Sequence[bytes]) -> bytes:
+    """A measurement frame of already encoded reports."""
+    return join_frame(meas_frame_head(gateway), items)
+
+
+def station_frame(station: str, items: Sequence[bytes]) -> bytes:
+    """A station frame of already encoded reports."""
+    return join_frame(b'"v":1,"station":' + orjson.dumps(station), items)
