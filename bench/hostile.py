@@ -17,7 +17,11 @@ The bad messages are
   strings and numbers at the top level, future and ancient timestamps, a station or
   sensor that is not the one of the key, re-sent (duplicate) and replayed sequence
   numbers;
-- Hypothesis-generated mutations of valid reports (``hypothesis_items()``), seeded.
+- Hypothesis-generated mutations of valid reports (``hypothesis_items()``), seeded;
+- station frames (``field/rssi-frame/<station>``): bad as a whole in the corpus (not JSON,
+  not a frame, too many reports, too large, another station's), and, in the storm, about
+  one message in 50 a frame of valid reports with one or two bad ones among them
+  (``ValidTraffic.frame``): each bad report must be refused alone, the others delivered.
 
 Every bad message carries the reason the gateway must give. A corpus item's reason is
 known by construction (and checked against ``classify``); a generated one is *classified*
@@ -1497,7 +1501,7 @@ async def _storm(
             payloads = {
                 o.payload if "/meas/" in o.key else report_bytes(o.payload) for o in outputs
             }
-            accepts_after = all(p.payload in payloads for p in probe)
+            accepts_after = all(_out_bytes(p) in payloads for p in probe)
         return _Outcome(
             sent_bad,
             sent_valid,
@@ -1528,6 +1532,12 @@ def _frame_items(payload: bytes) -> list[bytes]:
         return [bytes(r) for r in _FRAME_ITEMS.decode(payload).reports]
     except msgspec.DecodeError:
         return [payload]  # counted misrouted: not a report
+
+
+def _out_bytes(acc: Accepted) -> bytes:
+    """The bytes a valid report comes out as: an RSSI report as a frame item (the JSON
+    value without the whitespace around it), an occupancy report as sent."""
+    return acc.payload.strip(b" \t\r\n") if acc.kind == "rssi" else acc.payload
 
 
 def _tally(out: _Outcome) -> dict[str, Any]:
@@ -1577,8 +1587,8 @@ def _tally(out: _Outcome) -> dict[str, Any]:
                 delivered[report_bytes(s.payload)] += 1
         except ValueError:
             misrouted += 1
-    valid_payloads = Counter(a.payload for a in out.sent_valid)
-    lost = [a for a in out.sent_valid if delivered[a.payload] < 1]
+    valid_payloads = Counter(_out_bytes(a) for a in out.sent_valid)
+    lost = [a for a in out.sent_valid if delivered[_out_bytes(a)] < 1]
     leaked = sum(max(0, n - valid_payloads[p]) for p, n in delivered.items())
     return {
         "expected_reasons": dict(sorted(Counter(str(i.expected) for i in out.sent_bad).items())),
@@ -1649,6 +1659,8 @@ def run_hostile(
         "bench": "hostile",
         "seed": seed,
         "sent_bad": len(out.sent_bad),
+        "frame_bad_items": sum(i.name.startswith("frame item:") for i in out.sent_bad),
+        "frame_valid_items": sum(a.name == "frame item" for a in out.sent_valid),
         "refused": len(out.rejects),
         "reasons": tally["reasons"],
         "expected_reasons": tally["expected_reasons"],

@@ -93,6 +93,7 @@ class GatewayService:
         self._meas_keys = [self.keys.measurement_frame(k) for k in range(self.shards)]
         self._pending: list[list[bytes]] = [[] for _ in range(self.shards)]
         self._frame_head = meas_frame_head(self.instance)
+        self._held = asyncio.Event()  # set once a report waits for its frame
         self._subscription: Any = None
         self.started_ms = clock_ms()
         self.recent: deque[Reject] = deque(maxlen=100)
@@ -161,6 +162,7 @@ class GatewayService:
             shard = self._shard_of[vehicle] = shard_of(vehicle, self.shards)
         pending = self._pending[shard]
         pending.append(item)
+        self._held.set()
         if len(pending) >= self.settings.frame_max_reports:
             await self._flush_shard(shard)
 
@@ -182,9 +184,12 @@ class GatewayService:
         return sum(len(p) for p in self._pending)
 
     async def _frames(self) -> None:
+        """Publish the frames ``frame_ms`` after a report came to wait (idle: no wake-ups)."""
         period = self.settings.frame_ms / 1000
         while True:
+            await self._held.wait()
             await asyncio.sleep(period)
+            self._held.clear()  # before the flush: what comes meanwhile sets it again
             try:
                 await self.flush()
             except BusError as exc:

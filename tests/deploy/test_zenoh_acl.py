@@ -40,6 +40,7 @@ from services.runtime.bus import BusSettings
 from services.runtime.bus.router_config import RouterConfigError, load_router_config
 from services.runtime.bus.zenoh_bus import ZenohBus
 from shared.contracts import TrackEstimate, ZoneState, decode
+from shared.frames import MeasurementFrame
 from shared.keys import SiteKeys
 from tests.field.procs import Proc, free_port
 
@@ -521,8 +522,8 @@ def test_the_platform_runs_under_the_acl(router: str, tmp_path: Path) -> None:
             accepted = 0
             async with asyncio.timeout(WAIT_S):
                 while accepted < kinds.count("rssi") or len(vehicles) < 3 or len(zone_ids) < 2:
-                    while meas.get_nowait() is not None:
-                        accepted += 1
+                    while (sample := meas.get_nowait()) is not None:
+                        accepted += len(decode(MeasurementFrame, sample.payload).reports)
                     while (sample := tracks.get_nowait()) is not None:
                         vehicles.add(decode(TrackEstimate, sample.payload).vehicle)
                     while (sample := zones.get_nowait()) is not None:

@@ -23,6 +23,7 @@ from field.simulator.trace import read_trace
 from services.runtime.bus import BusSettings, Sample, Subscription
 from services.runtime.bus.zenoh_bus import ZenohBus
 from shared.contracts import OccupancyEntry, Reject, RssiReport, decode
+from shared.frames import MeasurementFrame
 from shared.keys import SiteKeys
 from tests.field.procs import ROOT, WAIT_S, Proc, free_port
 
@@ -67,6 +68,18 @@ async def _collect(sub: Subscription[Sample], n: int, what: str) -> list[Sample]
     return got
 
 
+async def _collect_reports(sub: Subscription[Sample], n: int) -> list[RssiReport]:
+    """The first ``n`` reports of the measurement frames arriving on ``sub``."""
+    got: list[RssiReport] = []
+    try:
+        async with asyncio.timeout(WAIT_S):
+            while len(got) < n:
+                got += decode(MeasurementFrame, (await sub.recv()).payload).reports
+    except TimeoutError:
+        pytest.fail(f"only {len(got)} of {n} measurements arrived")
+    return got
+
+
 def test_the_gateway_accepts_every_report_of_two_loops(
     router: str, trace: Path, logs: Path
 ) -> None:
@@ -88,7 +101,7 @@ def test_the_gateway_accepts_every_report_of_two_loops(
             summary = replayer.last_json()
             assert summary["loops"] == 2 and summary["stopped"] is False
             assert summary["sent"] == {k: 2 * counts[k] for k in ("rssi", "occupancy", "truth")}
-            got_meas = await _collect(meas, 2 * counts["rssi"], "measurements")
+            got_meas = await _collect_reports(meas, 2 * counts["rssi"])
             got_changes = await _collect(changes, 2 * counts["occupancy"], "occupancy changes")
             # the gateway publishes a refusal before the reports that follow it: none came
             refused = []
@@ -96,8 +109,7 @@ def test_the_gateway_accepts_every_report_of_two_loops(
                 refused.append(decode(Reject, sample.payload))
             assert refused == []
         seqs: dict[str, list[int]] = {}
-        for sample in got_meas:
-            report = decode(RssiReport, sample.payload)
+        for report in got_meas:
             seqs.setdefault(report.station, []).append(report.seq)
         for station, numbers in seqs.items():
             assert len(set(numbers)) == len(numbers), station  # loop 2 numbered anew

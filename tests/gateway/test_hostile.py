@@ -206,7 +206,9 @@ def test_storm_through_the_real_gateway_refuses_every_bad_message_and_loses_noth
     f = hostile.run_hostile(n_bad=10_000, rate_hz=300.0, seed=0, include_odd_sources=True)
     assert f["crashes"] == 0 and f["gateway_alive_after"] and f["gateway_exit_code"] == 0
     assert f["accepts_after_storm"]
-    assert f["sent_bad"] == 10_000
+    # the bad messages, and the bad reports of the station frames (each refused alone)
+    assert f["sent_bad"] == 10_000 + f["frame_bad_items"] and f["frame_bad_items"] > 100
+    assert f["frame_valid_items"] > 300  # the good reports of those frames, each delivered
     assert f["refused"] == f["sent_bad"], f["mismatch_examples"]
     assert f["mismatches"] == 0 and f["unrefused"] == 0 and f["unexpected_rejects"] == 0
     assert f["reasons"] == f["expected_reasons"]
