@@ -63,11 +63,14 @@ def bench_accuracy(
 def bench_gateway(
     reports: Annotated[int, typer.Option(min=100, help="Reports per round")] = 20_000,
     rounds: Annotated[int, typer.Option(min=1, help="Alternating rounds of each relay")] = 3,
+    frame: Annotated[
+        int, typer.Option(min=1, help="Reports per station frame from the field (1: alone)")
+    ] = 1,
 ) -> None:
     """Accepted reports per second through the gateway against a bare Zenoh relay."""
     from bench import gateway
 
-    emit_json_line(gateway.run(reports=reports, rounds=rounds, console=Console()))
+    emit_json_line(gateway.run(reports=reports, rounds=rounds, console=Console(), frame=frame))
 
 
 @bench_app.command("faults")

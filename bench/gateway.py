@@ -24,6 +24,7 @@ import sys
 import time
 from typing import Any
 
+import msgspec
 import orjson
 from rich.console import Console
 from rich.table import Table
@@ -33,7 +34,7 @@ from services.console import phase
 from services.runtime.bus import BusSettings
 from services.runtime.bus.zenoh_bus import ZenohBus
 from services.runtime.clock import wall_ms
-from shared.frames import join_frame, meas_frame_head, meas_reports
+from shared.frames import join_frame, meas_frame_head, meas_reports, station_frame
 from shared.keys import SiteKeys
 
 __all__ = ["run"]
@@ -47,9 +48,12 @@ def _free_endpoint() -> str:
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
-def _payloads(n: int, now_ms: int) -> list[tuple[str, bytes]]:
+def _payloads(n: int, now_ms: int, frame: int = 1) -> list[tuple[str, bytes]]:
+    """``n`` reports of 200 stations; with ``frame`` > 1, each station's consecutive reports
+    in station frames of ``frame`` reports."""
     keys = SiteKeys(SITE_ID)
     out = []
+    held: dict[str, list[bytes]] = {}
     for i in range(n):
         station = f"obu-{i % 200}"
         msg = {
@@ -62,8 +66,29 @@ def _payloads(n: int, now_ms: int) -> list[tuple[str, bytes]]:
                 {"sensor": f"S{(i + k) % 20 + 1:02d}", "rssi_dbm": -60.0 - k} for k in range(16)
             ],
         }
-        out.append((keys.rssi_report(station), orjson.dumps(msg)))
+        if frame <= 1:
+            out.append((keys.rssi_report(station), orjson.dumps(msg)))
+            continue
+        items = held.setdefault(station, [])
+        items.append(orjson.dumps(msg))
+        if len(items) == frame:
+            out.append((keys.rssi_frame(station), station_frame(station, items)))
+            del held[station]
+    out += [(keys.rssi_frame(s), station_frame(s, items)) for s, items in held.items()]
     return out
+
+
+def _reports_in(payloads: list[tuple[str, bytes]]) -> int:
+    return sum(
+        len(_FRAME_ITEMS.decode(p).reports) if "/rssi-frame/" in k else 1 for k, p in payloads
+    )
+
+
+class _Items(msgspec.Struct):
+    reports: list[msgspec.Raw]
+
+
+_FRAME_ITEMS = msgspec.json.Decoder(_Items)
 
 
 async def _relay(endpoint: str) -> None:
@@ -72,13 +97,17 @@ async def _relay(endpoint: str) -> None:
     bus = await ZenohBus.open(BusSettings(connect=[endpoint]))
     stop = asyncio.Event()
     asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, stop.set)
-    sub = bus.subscribe(keys.rssi_reports(), queue_size=1_000_000, local=False)
+    sub = bus.subscribe(keys.field_reports(), queue_size=1_000_000, local=False)
     head = meas_frame_head("relay")
 
     async def pump() -> None:
         async for sample in sub:
-            frame = join_frame(head, [bytes(sample.payload)])
-            await bus.publish(keys.measurement_frame(0), frame)
+            payload = bytes(sample.payload)
+            if "/rssi-frame/" in sample.key:  # its items as they are, unchecked
+                items = [bytes(r) for r in _FRAME_ITEMS.decode(payload).reports]
+            else:
+                items = [payload]
+            await bus.publish(keys.measurement_frame(0), join_frame(head, items))
 
     task = asyncio.create_task(pump())
     print("ready", flush=True)
@@ -105,9 +134,10 @@ async def _measure(
         for key, payload in payloads:
             await bus.publish(key, payload)
         got = 0
+        want = _reports_in(payloads)
         last = t0
         deadline = time.monotonic() + timeout_s
-        while got < len(payloads):
+        while got < want:
             left = deadline - time.monotonic()
             if left <= 0:
                 break
@@ -118,7 +148,7 @@ async def _measure(
             got += len(meas_reports(sample.payload)[0])
             last = time.perf_counter()
         spent = cpu.process_seconds(relay_pid) - cpu0
-        return got / max(last - t0, 1e-9), len(payloads) - got, spent / max(got, 1) * 1e6
+        return got / max(last - t0, 1e-9), want - got, spent / max(got, 1) * 1e6
     finally:
         await bus.close()
 
@@ -129,8 +159,12 @@ def _start(args: list[str], env: dict[str, str]) -> subprocess.Popen[bytes]:
     )
 
 
-def run(reports: int = 20_000, rounds: int = 3, console: Console | None = None) -> dict[str, Any]:
+def run(
+    reports: int = 20_000, rounds: int = 3, console: Console | None = None, frame: int = 1
+) -> dict[str, Any]:
     """Bare relay and gateway in turn, ``rounds`` times, on the same payloads; the figures.
+
+    ``frame`` > 1: the field publishes station frames of that many reports.
 
     The rounds alternate (relay, gateway, relay, ...) so that a change of the machine's load
     falls on both; each figure is the median over the rounds, and the ratio is of medians.
@@ -150,7 +184,7 @@ def run(reports: int = 20_000, rounds: int = 3, console: Console | None = None) 
             for name, args in [(n, a) for _ in range(rounds) for n, a in relays.items()]:
                 proc = _start(args, env)
                 try:
-                    payloads = _payloads(reports, wall_ms())
+                    payloads = _payloads(reports, wall_ms(), frame)
                     results[name].append(
                         asyncio.run(_measure(endpoint, payloads, timeout_s=120, relay_pid=proc.pid))
                     )
@@ -165,8 +199,9 @@ def run(reports: int = 20_000, rounds: int = 3, console: Console | None = None) 
         router.send_signal(signal.SIGTERM)
         router.wait(timeout=10)
     table = Table(
-        title=f"gateway throughput, {reports} RSSI reports of 16 readings, "
-        f"median of {rounds} alternating rounds"
+        title=f"gateway throughput, {reports} RSSI reports of 16 readings"
+        + (f" in station frames of {frame}" if frame > 1 else "")
+        + f", median of {rounds} alternating rounds"
     )
     for col in ("relay", "reports/s", "rounds", "lost", "CPU us/report"):
         table.add_column(col)
@@ -189,6 +224,7 @@ def run(reports: int = 20_000, rounds: int = 3, console: Console | None = None) 
     gw, bare = med["gateway"], med["bare relay"]
     return {
         "bench": "gateway",
+        "station_frame": frame,
         "accepted_per_s": round(gw[0], 1),
         "bare_relay_per_s": round(bare[0], 1),
         "ratio": round(gw[0] / bare[0], 3),

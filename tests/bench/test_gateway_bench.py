@@ -18,3 +18,13 @@ def test_the_gateway_bench_relays_every_report_through_both_and_prints_its_figur
     # the relaying processes' CPU time was read (in clock ticks of 10 ms: 2,000 reports
     # of at least a few us each take several)
     assert line["cpu_us_per_report"] > 0 and line["bare_relay_cpu_us_per_report"] > 0
+
+
+def test_the_gateway_bench_takes_station_frames_from_the_field() -> None:
+    result = CliRunner().invoke(
+        app, ["bench", "gateway", "--reports", "2000", "--rounds", "1", "--frame", "25"]
+    )
+    assert result.exit_code == 0, result.output
+    line = orjson.loads(result.output.strip().splitlines()[-1])
+    assert line["station_frame"] == 25 and line["lost"] == 0
+    assert line["accepted_per_s"] > 0 and line["bare_relay_per_s"] > 0
