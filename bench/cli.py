@@ -46,6 +46,37 @@ def bench_speed(
     )
 
 
+@bench_app.command("localization")
+def bench_localization(
+    spots: Annotated[int, typer.Option(min=100, help="Spots of the generated grid")] = 2000,
+    vehicles: Annotated[int, typer.Option(min=1, help="Simulated vehicles")] = 100,
+    duration: Annotated[float, typer.Option(min=2.0, help="Seconds of their reports")] = 12.0,
+    batch: Annotated[
+        list[int] | None, typer.Option("--batch", min=1, help="Batch size (repeatable)")
+    ] = None,
+    repeats: Annotated[int, typer.Option(min=1, help="Timed repeats, the best kept")] = 5,
+    budget: Annotated[float, typer.Option(min=0.0, help="Seconds per repeat")] = 0.05,
+    only_default: Annotated[
+        bool, typer.Option("--only-default", help="Only the default locator")
+    ] = False,
+) -> None:
+    """Microseconds per report of each locator (readings included), by batch size."""
+    from bench import localization
+
+    emit_json_line(
+        localization.run(
+            spots,
+            vehicles,
+            duration,
+            tuple(batch) if batch else localization.BATCHES,
+            repeats=repeats,
+            budget_s=budget,
+            only_default=only_default,
+            console=Console(),
+        )
+    )
+
+
 @bench_app.command("accuracy")
 def bench_accuracy(
     runs: Annotated[int, typer.Option(help="Monte Carlo runs per scored configuration")] = 200,
