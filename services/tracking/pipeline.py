@@ -13,6 +13,8 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Sequence
+from itertools import chain
+from operator import attrgetter
 
 import numpy as np
 import numpy.typing as npt
@@ -28,6 +30,10 @@ from shared.roads import RoadNetwork
 from shared.site import Site
 
 __all__ = ["TrackPipeline"]
+
+_READINGS = attrgetter("readings")
+_SENSOR = attrgetter("sensor")
+_RSSI = attrgetter("rssi_dbm")
 
 
 class TrackPipeline:
@@ -58,12 +64,15 @@ class TrackPipeline:
     def readings(self, reports: Sequence[RssiReport]) -> Readings:
         """The heard readings of each report (sparse: a city has thousands of sensors)."""
         index = self.site.sensor_index
-        counts = [len(r.readings) for r in reports]
+        groups = list(map(_READINGS, reports))
+        counts = list(map(len, groups))
         total = sum(counts)
-        cols = np.fromiter(
-            (index.get(x.sensor, -1) for r in reports for x in r.readings), np.intp, total
-        )
-        values = np.fromiter((x.rssi_dbm for r in reports for x in r.readings), float, total)
+        flat = list(chain.from_iterable(groups))
+        try:
+            cols = np.fromiter(map(index.__getitem__, map(_SENSOR, flat)), np.intp, total)
+        except KeyError:  # an unknown sensor: -1, counted
+            cols = np.fromiter((index.get(x.sensor, -1) for x in flat), np.intp, total)
+        values = np.fromiter(map(_RSSI, flat), float, total)
         unknown = int(np.count_nonzero(cols < 0))
         if unknown:
             self.counters["unknown_sensor_readings"] += unknown

@@ -53,8 +53,11 @@ sandwich ``(J'WJ)^-1 J'W S W J (J'WJ)^-1`` with ``S = diag(var rho_i)``.
 Road-constrained maximum likelihood (``road_ml_fix``), the study's projection line
 generalised to a network: the same ``C`` minimised over the along-road coordinate ``s``
 of a road, ``x = p(s)`` (``RoadNetwork.point_at``). A grid of ``step_m`` over a window of
-``+- window_m`` around the projection of the start point finds the two lowest basins; each
-is refined by a 1-D Levenberg-Marquardt (Newton curvature when positive) with
+``+- window_m`` around the projection of the start point finds the two lowest basins of
+each candidate road (the grid is evaluated in float32: it only places the basins); of a
+report's basins, the ``refine`` lowest (3) within ``refine_margin`` (25 dB^2) of its
+lowest are refined (refining moves a basin's cost by less than that within one grid step
+of 1 m), each by a 1-D Levenberg-Marquardt (Newton curvature when positive) with
 ``dm_i/ds = J_i t`` (``t`` the segment tangent) within ``+- step_m`` of the grid point,
 that bracket split at the polyline's vertices: the cost has a kink at a vertex and each
 adjacent segment can hold its own minimum, so each piece is solved on its own segment and
@@ -490,33 +493,60 @@ def _road_grid(
     gamma: float,
     h2: float,
     offsets: FloatArray,
-) -> tuple[FloatArray, FloatArray]:
-    """The two lowest grid local minima (the second equals the first if alone) per report."""
-    grid = np.clip(s0[:, None] + offsets[None, :], 0.0, net.lengths_m[road][:, None])
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """The two lowest grid local minima per report-road row (the second equals the first
+    if alone) and their grid costs (``inf`` for a missing second).
+
+    The grid only finds the basins (the refinement is in float64): it is evaluated in
+    float32, each row's points and anchors relative to its grid centre, as
+    ``C / k1^2 = sum_i w_i (ln q_i + r0_i / k1)^2`` with every ``q_i`` of a row from one
+    small matrix product.
+    """
+    lengths = net.lengths_m[road][:, None]
+    grid = np.clip(s0[:, None] + offsets[None, :], 0.0, lengths)
     pts, _ = net.point_at(road[:, None], grid)
     k1 = 5.0 * gamma / LN10
-    best = np.empty(road.size)
-    second = np.empty(road.size)
-    for blk in _blocks(road.size, hd.ax.shape[0] * offsets.size, GRID_BLOCK_ELEMENTS):
-        dx = pts[None, blk, :, 0] - hd.ax[:, blk, None]
-        dy = pts[None, blk, :, 1] - hd.ay[:, blk, None]
-        q = dx * dx
-        q += dy * dy
-        q += h2
-        e = np.log(q)
-        e *= k1
-        e += hd.r0[:, blk, None]
-        e *= hd.w[:, blk, None]
-        cost = np.einsum("mij,mij->ij", e, e)
-        padded = np.pad(cost, ((0, 0), (1, 1)), constant_values=np.inf)
-        local = (cost <= padded[:, :-2]) & (cost <= padded[:, 2:])
-        ranked = np.argsort(np.where(local, cost, np.inf), axis=1)[:, :2]
-        rows = np.arange(cost.shape[0])
-        two = np.isfinite(np.where(local, cost, np.inf)[rows, ranked[:, 1]])
-        g = grid[blk]
-        best[blk] = g[rows, ranked[:, 0]]
-        second[blk] = np.where(two, g[rows, ranked[:, 1]], best[blk])
-    return best, second
+    f32 = np.float32
+    centre = pts[:, offsets.size // 2, :]
+    px = pts[..., 0] - centre[:, 0, None]
+    py = pts[..., 1] - centre[:, 1, None]
+    ax = (hd.ax - centre[None, :, 0]).T
+    ay = (hd.ay - centre[None, :, 1]).T
+    # q = |p - a|^2 + h^2 = [ax, ay, |a|^2 + h^2] . [-2 px, -2 py, 1] + |p|^2: one matmul
+    lhs = np.stack([ax, ay, ax * ax + ay * ay + h2], axis=2).astype(f32)  # (n, M, 3)
+    rhs = np.stack([-2.0 * px, -2.0 * py, np.ones_like(px)], axis=1).astype(f32)  # (n, 3, G)
+    pp = (px * px + py * py).astype(f32)[:, None, :]
+    rk = (hd.r0 / k1).T.astype(f32)[:, :, None]
+    w = hd.w.T.astype(f32)[:, :, None]
+    n = road.size
+    cost = np.empty((n, offsets.size), dtype=f32)
+    tiny = f32(1e-6)
+    for blk in _blocks(n, hd.ax.shape[0] * offsets.size, GRID_BLOCK_ELEMENTS):
+        q = np.matmul(lhs[blk], rhs[blk])
+        q += pp[blk]
+        np.maximum(q, tiny, out=q)  # rounding, with no antenna height
+        np.log(q, out=q)
+        q += rk[blk]
+        q *= w[blk]
+        cost[blk] = np.einsum("imj,imj->ij", q, q)
+    inf = f32(np.inf)
+    padded = np.pad(cost, ((0, 0), (1, 1)), constant_values=inf)
+    local = np.where((cost <= padded[:, :-2]) & (cost <= padded[:, 2:]), cost, inf)
+    ranked = (
+        np.argpartition(local, 1, axis=1)[:, :2] if offsets.size > 1 else np.zeros((n, 2), np.intp)
+    )
+    rows = np.arange(n)
+    c1 = local[rows, ranked[:, 0]]
+    c2 = local[rows, ranked[:, 1]]
+    swap = c2 < c1
+    i1 = np.where(swap, ranked[:, 1], ranked[:, 0])
+    i2 = np.where(swap, ranked[:, 0], ranked[:, 1])
+    c1, c2 = np.minimum(c1, c2), np.maximum(c1, c2)
+    two = np.isfinite(c2)
+    best = grid[rows, i1]
+    second = np.where(two, grid[rows, i2], best)
+    k2 = k1 * k1
+    return best, second, c1.astype(float) * k2, np.where(two, c2, np.inf).astype(float) * k2
 
 
 def _road_refine(
@@ -608,6 +638,8 @@ def road_ml_fix(
     iters: int = 10,
     k_start: int = 4,
     min_sensors: int = 2,
+    refine: int = 3,
+    refine_margin: float = 25.0,
 ) -> RoadFixes:
     """Maximum-likelihood fixes constrained to a road: along-road coordinate and variance."""
     hd = _compact(rssi, anchors, p0)
@@ -634,13 +666,26 @@ def road_ml_fix(
     sub = hd.take(pt)
     h2 = h_m * h_m
     offsets = np.arange(-window_m, window_m + 0.5 * step_m, step_m)
-    s1, s2 = _road_grid(sub, network, rd, s0, gamma, h2, offsets)
-    # refine both grid minima, each bracket split at the vertices (the cost has a kink
-    # there and each segment may hold its own minimum); keep the lowest cost per report
+    s1, s2, c1, c2 = _road_grid(sub, network, rd, s0, gamma, h2, offsets)
+    # refine the lowest grid minima of each report (two per road, at most ``refine``
+    # over its roads), each bracket split at the vertices (the cost has a kink there and
+    # each segment may hold its own minimum); keep the lowest cost per report
     pt = np.concatenate([pt, pt])
     rd = np.concatenate([rd, rd])
-    row, seg, lo, hi = _segment_brackets(network, rd, np.concatenate([s1, s2]), step_m)
-    s_start = np.concatenate([s1, s2])[row]
+    s12 = np.concatenate([s1, s2])
+    c12 = np.concatenate([c1, c2])
+    order = np.lexsort((c12, pt))
+    first = np.ones(order.size, dtype=bool)
+    first[1:] = pt[order][1:] != pt[order][:-1]
+    start_of = np.maximum.accumulate(np.where(first, np.arange(order.size), 0))
+    rank = np.arange(order.size) - start_of
+    best = np.empty(order.size)
+    best[order] = c12[order][start_of]
+    near = c12 <= best + refine_margin
+    keep = order[(rank < max(refine, 1)) & ((rank == 0) | (np.isfinite(c12) & near)[order])]
+    pt, rd, s12 = pt[keep], rd[keep], s12[keep]
+    row, seg, lo, hi = _segment_brackets(network, rd, s12, step_m)
+    s_start = s12[row]
     pt, rd = pt[row], rd[row]
     sub = hd.take(pt)
     s = np.empty(pt.size)

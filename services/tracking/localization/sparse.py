@@ -77,12 +77,20 @@ class Readings:
         n = cnt.shape[0]
         row = np.repeat(np.arange(n, dtype=np.intp), cnt)
         keep = (col >= 0) & np.isfinite(val)
-        row, col, val = row[keep], col[keep], val[keep]
-        order = np.lexsort((-val, col, row))
-        row, col, val = row[order], col[order], val[order]
-        first = np.ones(row.size, dtype=bool)
-        first[1:] = (row[1:] != row[:-1]) | (col[1:] != col[:-1])
-        row, col, val = row[first], col[first], val[first]
+        if not keep.all():
+            row, col, val = row[keep], col[keep], val[keep]
+        # by report, then sensor; a sensor heard twice in a report (rare) keeps its strongest
+        key = row * max(n_sensors, 1) + col
+        order = np.argsort(key, kind="stable")
+        sorted_key = key[order]
+        if sorted_key.size > 1 and np.any(sorted_key[1:] == sorted_key[:-1]):
+            order = np.lexsort((-val, col, row))
+            row, col, val = row[order], col[order], val[order]
+            first = np.ones(row.size, dtype=bool)
+            first[1:] = (row[1:] != row[:-1]) | (col[1:] != col[:-1])
+            row, col, val = row[first], col[first], val[first]
+        else:
+            row, col, val = row[order], col[order], val[order]
         per_row = np.bincount(row, minlength=n)
         start = np.concatenate([[0], np.cumsum(per_row)[:-1]]).astype(np.intp)
         slot = np.arange(row.size, dtype=np.intp) - start[row]
