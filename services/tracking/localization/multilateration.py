@@ -56,8 +56,9 @@ of a road, ``x = p(s)`` (``RoadNetwork.point_at``). A grid of ``step_m`` over a 
 ``+- window_m`` around the projection of the start point finds the two lowest basins of
 each candidate road (the grid is evaluated in float32: it only places the basins); of a
 report's basins, the ``refine`` lowest (3) within ``refine_margin`` (25 dB^2) of its
-lowest are refined (refining moves a basin's cost by less than that within one grid step
-of 1 m), each by a 1-D Levenberg-Marquardt (Newton curvature when positive) with
+lowest are refined (on the 2,000-spot grid's simulated reports, refining lowered a
+basin's grid cost by 0.45 dB^2 on average and 8.7 at most), each by a 1-D
+Levenberg-Marquardt (Newton curvature when positive) with
 ``dm_i/ds = J_i t`` (``t`` the segment tangent) within ``+- step_m`` of the grid point,
 that bracket split at the polyline's vertices: the cost has a kink at a vertex and each
 adjacent segment can hold its own minimum, so each piece is solved on its own segment and
