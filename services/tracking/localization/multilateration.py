@@ -561,22 +561,54 @@ def _road_refine(
     h2: float,
     iters: int,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """1-D Levenberg-Marquardt over ``s`` in ``[lo, hi]``, a bracket within one segment."""
+    """1-D Levenberg-Marquardt over ``s`` in ``[lo, hi]``, a bracket within one segment.
+
+    On the segment's line ``q_i = (s - c_i)^2 + b_i``, ``c_i`` the along-road coordinate
+    of anchor ``i``'s foot and ``b_i`` its squared distance to the line plus ``h^2``, both
+    computed once; then ``de_i/ds = 2 k1 (s - c_i) / q_i`` and
+    ``d2e_i/ds2 = 2 k1 (b_i - (s - c_i)^2) / q_i^2``.
+    """
     a = net.seg_a[seg]
     t = net.seg_tangent[seg]
-    s0 = net.seg_s0[seg]
     k1 = 5.0 * gamma / LN10
+    k2 = 2.0 * k1
+    rx = hd.ax - a[:, 0]
+    ry = hd.ay - a[:, 1]
+    c = rx * t[:, 0]
+    c += ry * t[:, 1]
+    b = rx * rx
+    b += ry * ry
+    b -= c * c
+    np.maximum(b, 0.0, out=b)
+    b += h2
+    c += net.seg_s0[seg]
+    w, r0 = hd.w, hd.r0
+    d, dd, q, e, g, u = (np.empty_like(c) for _ in range(6))
+    s2 = "ij,ij->j"
 
     def evaluate(sv: FloatArray) -> FloatArray:
         """Cost, gradient and Gauss-Newton and Newton curvatures (halved) at ``sv``."""
-        u = sv - s0
-        e, jx, jy, c = _terms(hd, a[:, 0] + u * t[:, 0], a[:, 1] + u * t[:, 1], gamma, h2)
-        j = jx * t[:, 0]
-        j += jy * t[:, 1]
-        s2 = "ij,ij->j"
-        gg = np.einsum(s2, j, j)
-        newton = gg - np.einsum(s2, e, c) - np.einsum(s2, e * j, j) / k1
-        return np.stack([np.einsum(s2, e, e), np.einsum(s2, j, e), gg, newton])
+        np.subtract(sv, c, out=d)
+        np.multiply(d, d, out=dd)
+        np.add(dd, b, out=q)
+        np.log(q, out=e)
+        np.multiply(e, k1, out=e)
+        np.add(e, r0, out=e)
+        np.multiply(e, w, out=e)
+        np.divide(w, q, out=u)
+        np.multiply(d, u, out=g)
+        np.multiply(g, k2, out=g)  # de/ds
+        np.subtract(b, dd, out=dd)
+        np.multiply(dd, u, out=dd)
+        np.multiply(dd, u, out=dd)
+        np.multiply(dd, k2, out=dd)  # d2e/ds2
+        out = np.empty((4, sv.shape[0]))
+        np.einsum(s2, e, e, out=out[0])
+        np.einsum(s2, g, e, out=out[1])
+        np.negative(out[1], out=out[1])  # the gradient of the model, dm/ds = -de/ds
+        np.einsum(s2, g, g, out=out[2])
+        out[3] = out[2] + np.einsum(s2, e, dd)
+        return out
 
     s = np.clip(s, lo, hi)
     cur = evaluate(s)
