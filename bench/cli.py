@@ -136,6 +136,26 @@ def bench_e2e(
     )
 
 
+@bench_app.command("refit")
+def bench_refit(
+    vehicles: Annotated[int, typer.Option(min=1, help="Simulated vehicles, 1 report/s each")] = 500,
+    duration: Annotated[float, typer.Option(min=10.0, help="Seconds of reports")] = 60.0,
+    mode: Annotated[
+        list[str] | None,
+        typer.Option("--mode", help="inline, thread or process (repeatable; all by default)"),
+    ] = None,
+) -> None:
+    """How long a tracking step waits for a self-calibration refit, per refit mode."""
+    from bench import refit
+    from services.tracking.calibration.worker import REFIT_MODES
+
+    modes = mode or list(REFIT_MODES)
+    bad = [m for m in modes if m not in REFIT_MODES]
+    if bad:
+        raise typer.BadParameter(f"unknown mode(s) {bad}; choose from {list(REFIT_MODES)}")
+    emit_json_line(refit.run(vehicles, duration, modes=modes, console=Console()))  # type: ignore[arg-type]
+
+
 @bench_app.command("guidance")
 def bench_guidance(
     spots: Annotated[int, typer.Option(min=100)] = 50_000,

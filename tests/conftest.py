@@ -52,6 +52,7 @@ INTEGRATION = (
     "api/test_ws.py",  # a uvicorn server
     "api/test_schemathesis.py",  # a uvicorn server under schemathesis
     "bench/",  # the benchmarks' own runs
+    "tracking/test_refit_worker.py",  # refit worker processes
 )
 
 

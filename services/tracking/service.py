@@ -9,7 +9,9 @@ for the batched engine, and publishes one ``TrackEstimate`` per update on
 predicted estimates, and deletes tracks silent past the deletion time. It declares the
 owner token ``.../alive/tracking/shard-<k>`` of each shard it owns, so that its ownership
 is visible to everyone on the bus. A malformed measurement is counted and skipped (the
-gateway should never let one through).
+gateway should never let one through). Self-calibration refits run off the loop (the
+``refit`` setting; ``calibration.worker``): one worker process for the instance's shards,
+started at the first refit and stopped with the service, so no tick waits for a refit.
 
 Surviving a crash: every ``snapshot_ms`` an owner publishes each shard's tracker snapshot
 (``Tracker.snapshot``) on ``.../snapshot/tracking/shard-<k>`` and, given a ``state_dir``,
@@ -41,6 +43,7 @@ from typing import Any, Literal
 
 from services.runtime.bus import Bus, LivelinessEvent, Query, Sample, Subscription, Token
 from services.runtime.clock import wall_ms
+from services.tracking.calibration.worker import make_refitter
 from services.tracking.ownership import Candidate, Claim
 from services.tracking.settings import TrackingSettings
 from services.tracking.snapshot import (
@@ -101,6 +104,8 @@ class TrackingService:
         self.shards = tuple(sorted(set(settings.shard)))
         self.n_shards = settings.shards
         self.config = config or TrackerConfig(self_calibrate=settings.self_calibrate)
+        # self-calibration refits off the loop, one worker for the shards (started lazily)
+        self.refitter = make_refitter(settings.refit) if self.config.self_calibrate else None
         self.tick_ms = settings.tick_ms
         self.instance = instance = settings.instance
         self.queue_size = settings.queue_size
@@ -222,12 +227,15 @@ class TrackingService:
         tracker: Tracker | None = None
         if data is not None:
             try:
-                tracker = Tracker.restore(self.site, data, self.config, sh.scope)
+                tracker = Tracker.restore(
+                    self.site, data, self.config, sh.scope, refitter=self.refitter
+                )
             except SnapshotError as exc:
                 self.counters["bad_snapshots"] += 1
                 log.warning("cannot resume", extra={"shard": sh.index, "error": str(exc)})
         if tracker is None:
-            tracker, source = Tracker(self.site, self.config), "empty"
+            tracker = Tracker(self.site, self.config, refitter=self.refitter)
+            source = "empty"
         else:
             self.counters["takeovers"] += 1
         if sh.meas is None:
@@ -366,6 +374,7 @@ class TrackingService:
             ),
             **dict(self.counters),
             **dict(tracker_counters),
+            **(dict(self.refitter.counters) if self.refitter is not None else {}),
         }
 
     async def on_stats(self, query: Query) -> bytes:
@@ -456,3 +465,5 @@ class TrackingService:
             for handle in self._closing:
                 handle.close()
             stats.close()
+            if self.refitter is not None:
+                self.refitter.close()

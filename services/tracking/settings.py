@@ -10,6 +10,7 @@ from pydantic import Field, model_validator
 from pydantic_settings import SettingsConfigDict
 
 from services.runtime.settings import IntList, ServiceSettings, split_list
+from services.tracking.calibration.worker import RefitMode
 
 __all__ = ["TrackingSettings"]
 
@@ -31,6 +32,11 @@ class TrackingSettings(ServiceSettings):
     tick_ms: int = Field(default=20, ge=1, le=1000, description="Batching tick")
     self_calibrate: bool = Field(
         default=True, description="Refit the radio channel from live reports"
+    )
+    refit: RefitMode = Field(
+        default="process",
+        description="Where self-calibration refits run: process (a worker process), thread,"
+        " or inline (in the tick, which it stalls)",
     )
     standby: bool = Field(
         default=True,

@@ -4,12 +4,16 @@ Composed from parts chosen once from ``TrackerConfig`` (``config``): a ``TrackPi
 (``pipeline``) of a ``Locator`` (``localization``) and a ``MotionModel`` (``motion``) over
 the track lifecycle, the channel the locator positions with, and, with self-calibration,
 a ``CalibrationScheduler`` (``calibration.scheduler``) whose refits replace that channel.
+Refits run in the step that makes them due unless the tracker is given a ``Refitter``
+(``calibration.worker``, as the live service does): then off the loop, and a later step
+takes the fit over.
 
 ``snapshot()`` freezes everything needed to go on exactly as before: each part's
 ``export_state`` (track records and counters, the motion model's filter bank, the channel,
 the calibration schedule, fit and shadow pipeline) in one versioned archive
 (``snapshot``); ``Tracker.restore`` imports them into a tracker of the same configuration.
-Not kept: the readings the calibrator stores, so a restored tracker refits from new reports.
+Not kept: the readings the calibrator stores, so a restored tracker refits from new reports,
+and a refit still running.
 """
 
 from __future__ import annotations
@@ -23,9 +27,11 @@ import numpy as np
 
 from services.tracking.calibration.scheduler import (
     CalibrationScheduler,
+    Refit,
     channel_from_fit,
     make_calibrator,
 )
+from services.tracking.calibration.worker import Refitter
 from services.tracking.config import (
     TrackerConfig,
     build_locator,
@@ -63,7 +69,10 @@ def build_pipeline(
 class Tracker:
     """Tracks every vehicle of a site from its RSSI reports."""
 
-    def __init__(self, site: Site, config: TrackerConfig | None = None) -> None:
+    def __init__(
+        self, site: Site, config: TrackerConfig | None = None, *, refitter: Refitter | None = None
+    ) -> None:
+        """``refitter``: where self-calibration refits run (module doc); None: in the step."""
         self.site = site
         self.config = config or TrackerConfig()
         self.network = RoadNetwork.from_site(site)
@@ -83,7 +92,9 @@ class Tracker:
                 shadow,
                 make_calibrator(site, self.network, cfg.calibration_min_readings),
                 cfg.calibrate_every,
+                refitter,
             )
+        self.last_refit: Refit | None = None  # the last refit that ended
 
     # -- parts ---------------------------------------------------------------------------
 
@@ -131,8 +142,11 @@ class Tracker:
         if self.calibration is not None:
             refit = self.calibration.observe(reports)
             if refit is not None:
+                self.last_refit = refit
                 self.counters["calibration_refits"] += 1
-                if refit.fit is not None:
+                if refit.failed:
+                    self.counters["calibration_refits_failed"] += 1
+                elif refit.fit is not None:
                     self.set_channel(*channel_from_fit(self.site, refit.fit))
                     self.counters["calibrations_applied"] += 1
         return self.pipeline.step(reports, now_ms)
@@ -194,13 +208,20 @@ class Tracker:
 
     @classmethod
     def restore(
-        cls, site: Site, data: bytes, config: TrackerConfig | None = None, scope: str = ""
+        cls,
+        site: Site,
+        data: bytes,
+        config: TrackerConfig | None = None,
+        scope: str = "",
+        *,
+        refitter: Refitter | None = None,
     ) -> Tracker:
         """A tracker of ``site`` and ``config`` in the state of ``snapshot(scope)``.
 
         ``SnapshotError`` for a snapshot of another site, scope, configuration or version.
+        ``refitter``: as for a new tracker (not part of the snapshot).
         """
-        tracker = cls(site, config)
+        tracker = cls(site, config, refitter=refitter)
         expect = {
             "site": site.id,
             "scope": scope,

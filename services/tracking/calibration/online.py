@@ -21,10 +21,15 @@ successful refit the reach comes from a quick fit of the heard readings.
 
 A fit is converged when it rests on ``min_readings`` readings, its standard errors are
 below ``tol_p0_db`` / ``tol_gamma`` and two successive refits agree within those.
+
+``refit`` is ``adopt(solve())``: ``solve`` computes the fit and changes nothing, so it can
+run on a copy (``refit_job``) in another thread or process while reports keep coming;
+``adopt`` takes its result over with the same convergence checks.
 """
 
 from __future__ import annotations
 
+import copy
 from typing import Any, Literal
 
 import numpy as np
@@ -396,6 +401,19 @@ class OnlineChannelCalibrator:
 
     def refit(self) -> ChannelFit | None:
         """Refit from the stored reports; None (fit unchanged) if the data do not suffice."""
+        return self.adopt(self.solve())
+
+    def refit_job(self) -> OnlineChannelCalibrator:
+        """This calibrator as it is now, for ``solve`` elsewhere (a thread, a process).
+
+        A shallow copy: it shares the stored reports, which ``add`` replaces and never
+        changes in place, so later reports do not reach the copy. Its fit goes back through
+        ``adopt`` of this calibrator.
+        """
+        return copy.copy(self)
+
+    def solve(self) -> ChannelFit | None:
+        """The fit ``refit`` would adopt, or None; changes nothing (``refit_job``)."""
         levels = self.censor_levels()
         reach = self._reach_fit(levels)  # the reach of the readings, fixed for the refit
         # the unheard pairs within reach, searched once with some slack (and again only
@@ -427,6 +445,13 @@ class OnlineChannelCalibrator:
                     at[moved] = xy[moved]
                 fit = self._fit_at(xy, levels, reach, unheard, tol[k + 1])
         except ValueError:
+            return None
+        return fit
+
+    def adopt(self, fit: ChannelFit | None) -> ChannelFit | None:
+        """Take a fit of ``solve`` as the current one and judge convergence (module doc);
+        None (no fit) leaves the fit as it is, not converged. Returns ``fit``."""
+        if fit is None:
             self._converged = False
             return None
         self._previous, self._fit = self._fit, fit

@@ -16,6 +16,7 @@ schedule. Refits need at least 50 stored reports.
 
 from __future__ import annotations
 
+import time
 import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -24,6 +25,7 @@ import numpy as np
 
 from services.tracking.calibration.fit import ChannelFit
 from services.tracking.calibration.online import OnlineChannelCalibrator
+from services.tracking.calibration.worker import Pending, Refitter
 from services.tracking.pipeline import TrackPipeline
 from services.tracking.snapshot import PartState
 from shared.arrays import FloatArray
@@ -67,9 +69,12 @@ def channel_from_fit(site: Site, fit: ChannelFit) -> tuple[Channel, FloatArray]:
 
 @dataclass(frozen=True)
 class Refit:
-    """A refit that ran: ``fit`` is the channel to take over, None when it did not converge."""
+    """A refit that ran: ``fit`` is the channel to take over, None when it did not converge
+    (or ``failed``: it did not run to the end, off the loop). ``took_s``: its own time."""
 
     fit: ChannelFit | None
+    failed: bool = False
+    took_s: float = 0.0
 
 
 class CalibrationScheduler:
@@ -78,11 +83,17 @@ class CalibrationScheduler:
     backoff_max = 16  # a converged refit waits at most 16 times the stored reports
 
     def __init__(
-        self, shadow: TrackPipeline, calibrator: OnlineChannelCalibrator, every: int
+        self,
+        shadow: TrackPipeline,
+        calibrator: OnlineChannelCalibrator,
+        every: int,
+        refitter: Refitter | None = None,
     ) -> None:
         self.shadow = shadow
         self.calibrator = calibrator
         self.every = every
+        self.refitter = refitter  # None: refits run in the step (module doc)
+        self.pending: Pending | None = None
         self.settled_refits = 0  # successive refits that converged
         self.refit_reports = 0  # reports stored at the last refit
         self.seen_since_refit = 0  # reports received since the last refit
@@ -115,10 +126,14 @@ class CalibrationScheduler:
         return self.seen_since_refit >= max(every, b * base)
 
     def observe(self, reports: Sequence[RssiReport]) -> Refit | None:
-        """Track ``reports`` in the shadow pipeline, store them, and refit when due."""
+        """Track ``reports`` in the shadow pipeline, store them, and refit when due.
+
+        Returns the refit that ended in this step, if any (module doc).
+        """
         shadow, cal = self.shadow, self.calibrator
         if not reports:
             return None
+        done = self._collect()
         self.seen_since_refit += len(reports)
         followed = self._followed(reports)
         estimates = shadow.step(followed) if followed else []
@@ -128,16 +143,39 @@ class CalibrationScheduler:
             readings = shadow.readings([followed[i] for i in rows])  # sparse: O(readings)
             cal.add(np.array([[e.x_m, e.y_m] for e in estimates]), readings)
             self.since_refit += len(estimates)
-        if not estimates or not self._due() or cal.n_reports < MIN_REPORTS:
-            return None
+        if (
+            not estimates
+            or self.pending is not None
+            or not self._due()
+            or cal.n_reports < MIN_REPORTS
+        ):
+            return done
         self.since_refit = self.seen_since_refit = 0
         self.refit_reports = cal.n_reports
-        fit = cal.refit()
-        if fit is not None and cal.converged:
+        if self.refitter is None:
+            t0 = time.perf_counter()
+            fit = cal.refit()
+            return self._settle(fit, time.perf_counter() - t0)
+        self.pending = self.refitter.submit(cal.refit_job())
+        return done
+
+    def _collect(self) -> Refit | None:
+        """The pending refit if it is done, adopted."""
+        pending, refitter = self.pending, self.refitter
+        if pending is None or refitter is None or not pending.done():
+            return None
+        self.pending = None
+        solved = refitter.collect(pending)
+        if solved is None:
+            return Refit(None, failed=True)
+        return self._settle(self.calibrator.adopt(solved.fit), solved.took_s)
+
+    def _settle(self, fit: ChannelFit | None, took_s: float) -> Refit:
+        if fit is not None and self.calibrator.converged:
             self.settled_refits += 1
-            return Refit(fit)
+            return Refit(fit, took_s=took_s)
         self.settled_refits = 0
-        return Refit(None)
+        return Refit(None, took_s=took_s)
 
     def export_state(self) -> PartState:
         """The schedule, the calibrator's fit and the shadow pipeline (not stored readings)."""
@@ -155,7 +193,10 @@ class CalibrationScheduler:
         )
 
     def import_state(self, state: PartState) -> None:
-        """Go on from a state of ``export_state``."""
+        """Go on from a state of ``export_state`` (a pending refit is dropped)."""
+        if self.pending is not None:
+            self.pending.future.cancel()
+            self.pending = None
         meta = state.meta
         self.settled_refits = int(meta["settled_refits"])
         self.refit_reports = int(meta["refit_reports"])

@@ -1,0 +1,72 @@
+"""Refits in a worker process: a city-size site's steps never wait for one, and a dead
+worker is replaced."""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+import time
+
+import pytest
+
+from bench.accuracy import field_data
+from bench.refit import city_site, city_ticks, run_mode
+from services.tracking.calibration.worker import Refitter
+from services.tracking.tracker import Tracker, TrackerConfig
+from shared.site import Site
+
+
+def test_city_steps_never_wait_for_a_refit(tmp_path_factory: pytest.TempPathFactory) -> None:
+    """2,000 sensors, 400 vehicles for 60 s, the channel configured 3 dB / 0.3 off.
+
+    Inline, the step that refits takes the refit's time (about a second and more here);
+    with a worker process no step waits for it. Wall-clock bounds are generous (the
+    machine is shared); the comparisons are not: every refit took far longer than any
+    step, so none ran in a step.
+    """
+    site = city_site(where=tmp_path_factory.mktemp("city"))
+    ticks = city_ticks(site, 400, 60.0)
+    run = run_mode(site, ticks, "process")
+    print(run.row())
+    assert run.corrected and run.applied >= 1 and run.failed == 0
+    assert run.steps_pending > 0.5 * run.steps  # refits were under way most of the run
+    assert run.longest_refit_ms > 5.0 * run.worst_step_pending_ms
+    assert run.worst_step_cpu_ms < 50.0
+    assert run.worst_step_pending_ms < 150.0  # < 50 ms on a quiet machine
+
+
+def _children() -> list[multiprocessing.process.BaseProcess]:
+    return multiprocessing.active_children()
+
+
+def test_a_dead_worker_is_replaced_and_the_refits_go_on(site: Site) -> None:
+    ch = site.channel
+    wrong = site.with_channel(ch.model_copy(update={"p0_dbm": ch.p0_dbm + 3.0, "gamma": 2.4}))
+    refitter = Refitter("process")
+    tracker = Tracker(wrong, TrackerConfig(calibrate_every=50), refitter=refitter)
+    sched = tracker.calibration
+    assert sched is not None and not refitter.started and _children() == []
+    killed = False
+    try:
+        for i in range(14):
+            d = field_data(site, 10.0, [7], vehicle=i)
+            for step in d.reports(site, prefix=f"drive{i}", t0_ms=i * 100_000):
+                tracker.step(step)
+                if sched.pending is not None:
+                    if not killed:  # the first worker dies under its first refit
+                        (worker,) = _children()
+                        assert worker.pid is not None
+                        os.kill(worker.pid, signal.SIGKILL)
+                        killed = True
+                    sched.pending.future.exception(timeout=120)
+        assert refitter.counters["refit_worker_crashes"] == 1
+        assert refitter.counters["refit_workers_started"] == 2
+        assert tracker.calibrated and abs(tracker.channel.gamma - 2.7) < 0.15
+        assert len(_children()) == 1
+    finally:
+        refitter.close()
+    deadline = time.monotonic() + 10
+    while _children() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert _children() == [] and not refitter.started  # the worker stopped with close
