@@ -5,7 +5,7 @@ tracker configured with a wrong channel (P0 3 dB high, gamma 0.3 low) that self-
 The reports go in as a live shard gets them, one tick (``tick_ms`` of report time) a step,
 back to back (no pacing: the worst case for a refit that shares the CPU). For each refit
 mode (``inline``: in the step; ``thread``; ``process``: a worker process) it prints the
-median and worst step (wall clock, and the worst step's CPU time on the loop's thread,
+median and worst step (wall clock, and the most CPU time of a step on the loop's thread,
 which the machine's other load does not inflate), the worst step while a refit was under
 way, the refits and their own time, and whether the channel came right.
 """
@@ -76,7 +76,7 @@ class RefitRun:
     median_step_ms: float
     worst_step_ms: float
     worst_step_pending_ms: float  # the worst step while a refit was under way (off the loop)
-    worst_step_cpu_ms: float  # the worst step's own CPU time (the loop's thread)
+    worst_step_cpu_ms: float  # the most CPU time a step took on the loop's thread
     steps_pending: int
     refits: int
     applied: int
@@ -163,12 +163,12 @@ def run(
     runs = [run_mode(site, ticks, m) for m in modes]
     table = Table(title=f"tracking steps and refits, {len(site.sensors)} sensors")
     for col in (
-        "refits run",
+        "refits",
         "median step ms",
         "worst step ms",
-        "worst step CPU ms",
-        "worst step, refit under way ms",
-        "refits (applied)",
+        "most CPU in a step ms",
+        "worst, refit under way ms",
+        "refits (taken over)",
         "longest refit ms",
         "gamma",
     ):

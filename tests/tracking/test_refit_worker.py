@@ -20,10 +20,10 @@ from shared.site import Site
 def test_city_steps_never_wait_for_a_refit(tmp_path_factory: pytest.TempPathFactory) -> None:
     """2,000 sensors, 400 vehicles for 60 s, the channel configured 3 dB / 0.3 off.
 
-    Inline, the step that refits takes the refit's time (about a second and more here);
-    with a worker process no step waits for it. Wall-clock bounds are generous (the
-    machine is shared); the comparisons are not: every refit took far longer than any
-    step, so none ran in a step.
+    Inline, the step that refits takes the refit's time (seconds here, ``bench refit``);
+    with a worker process no step waits for it: the longest refit took far longer than
+    any step while refits were under way, and no step spent 50 ms of CPU. The wall-clock
+    bound is generous (the machine is shared: a step also waits for other processes).
     """
     site = city_site(where=tmp_path_factory.mktemp("city"))
     ticks = city_ticks(site, 400, 60.0)
