@@ -10,8 +10,9 @@ predicted estimates, and deletes tracks silent past the deletion time. It declar
 owner token ``.../alive/tracking/shard-<k>`` of each shard it owns, so that its ownership
 is visible to everyone on the bus. A malformed measurement is counted and skipped (the
 gateway should never let one through). Self-calibration refits run off the loop (the
-``refit`` setting; ``calibration.worker``): one worker process for the instance's shards,
-started at the first refit and stopped with the service, so no tick waits for a refit.
+``refit`` setting; ``calibration.worker``): one worker (a process by default) for the
+instance's shards, started at the first refit and stopped with the service, so no tick
+waits for a refit.
 
 Surviving a crash: every ``snapshot_ms`` an owner publishes each shard's tracker snapshot
 (``Tracker.snapshot``) on ``.../snapshot/tracking/shard-<k>`` and, given a ``state_dir``,

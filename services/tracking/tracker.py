@@ -140,23 +140,32 @@ class Tracker:
         ``now_ms``: the caller's clock when the batch arrived (``TrackPipeline.step``).
         """
         if self.calibration is not None:
-            refit = self.calibration.observe(reports)
-            if refit is not None:
-                self.last_refit = refit
-                self.counters["calibration_refits"] += 1
-                if refit.failed:
-                    self.counters["calibration_refits_failed"] += 1
-                elif refit.fit is not None:
-                    self.set_channel(*channel_from_fit(self.site, refit.fit))
-                    self.counters["calibrations_applied"] += 1
+            self._ended(self.calibration.observe(reports))
         return self.pipeline.step(reports, now_ms)
+
+    def _ended(self, refit: Refit | None) -> None:
+        """Count a refit that ended; its fit, if it converged, is the channel from now on."""
+        if refit is None:
+            return
+        self.last_refit = refit
+        self.counters["calibration_refits"] += 1
+        if refit.failed:
+            self.counters["calibration_refits_failed"] += 1
+        elif refit.fit is not None:
+            self.set_channel(*channel_from_fit(self.site, refit.fit))
+            self.counters["calibrations_applied"] += 1
 
     def coast(self, now_ms: int) -> list[TrackEstimate]:
         """Predict every coasting track to ``now_ms`` (no measurement) and report it."""
         return self.pipeline.coast(now_ms)
 
     def tick(self, now_ms: int) -> tuple[list[str], list[str]]:
-        """Mark silent tracks coasting and delete long-silent ones; returns their vehicle ids."""
+        """Mark silent tracks coasting and delete long-silent ones; returns their vehicle ids.
+
+        A refit that ended off the loop is taken in here too, when no report came since.
+        """
+        if self.calibration is not None:
+            self._ended(self.calibration.collect())
         return self.pipeline.tick(now_ms)
 
     # -- snapshots -----------------------------------------------------------------------

@@ -118,6 +118,26 @@ def test_one_refit_at_a_time_and_the_schedule_counts_from_the_submission(
         refitter.close()
 
 
+def test_a_refit_that_ends_between_reports_is_taken_in_by_the_tick(
+    wrong: Site, steps: list[list[RssiReport]]
+) -> None:
+    refitter = Refitter("thread")
+    tracker = Tracker(wrong, TrackerConfig(calibrate_every=50), refitter=refitter)
+    sched = tracker.calibration
+    assert sched is not None
+    try:
+        k = 0
+        while sched.pending is None:
+            tracker.step(steps[k])
+            k += 1
+        _settle(tracker)
+        assert tracker.counters["calibration_refits"] == 0  # no report since
+        tracker.tick(steps[k - 1][0].ts_ms + 500)
+        assert tracker.counters["calibration_refits"] == 1 and sched.pending is None
+    finally:
+        refitter.close()
+
+
 def test_a_failed_refit_changes_nothing_and_the_next_one_runs(
     wrong: Site, steps: list[list[RssiReport]]
 ) -> None:

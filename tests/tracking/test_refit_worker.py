@@ -1,19 +1,26 @@
-"""Refits in a worker process: a city-size site's steps never wait for one, and a dead
-worker is replaced."""
+"""Refits in a worker process: a city-size site's steps never wait for one, a dead worker
+is replaced, and the live service stops its worker when it stops."""
 
 from __future__ import annotations
 
+import asyncio
 import multiprocessing
 import os
 import signal
 import time
+from typing import Any
 
 import pytest
 
 from bench.accuracy import field_data
 from bench.refit import city_site, city_ticks, run_mode
+from services.runtime.bus import MemoryBus, MemoryNetwork
 from services.tracking.calibration.worker import Refitter
+from services.tracking.service import TrackingService
+from services.tracking.settings import TrackingSettings
 from services.tracking.tracker import Tracker, TrackerConfig
+from shared.contracts import encode
+from shared.keys import SiteKeys
 from shared.site import Site
 
 
@@ -70,3 +77,48 @@ def test_a_dead_worker_is_replaced_and_the_refits_go_on(site: Site) -> None:
     while _children() and time.monotonic() < deadline:
         time.sleep(0.05)
     assert _children() == [] and not refitter.started  # the worker stopped with close
+
+
+def test_the_service_refits_in_a_worker_process_and_stops_it(site: Site) -> None:
+    ch = site.channel
+    wrong = site.with_channel(ch.model_copy(update={"p0_dbm": ch.p0_dbm + 3.0, "gamma": 2.4}))
+    steps = [
+        step
+        for i in range(14)
+        for step in field_data(site, 10.0, [7], vehicle=i).reports(
+            site, prefix=f"drive{i}", t0_ms=i * 100_000
+        )
+    ]
+
+    async def scenario() -> dict[str, Any]:
+        net = MemoryNetwork()
+        feeder = MemoryBus(net)
+        keys = SiteKeys(wrong.id)
+        svc = TrackingService(
+            wrong,
+            MemoryBus(net),
+            TrackingSettings(tick_ms=20, settle_ms=0),  # refits in a process by default
+            config=TrackerConfig(calibrate_every=50),
+        )
+        assert svc.refitter is not None and svc.refitter.mode == "process"
+        task = asyncio.create_task(svc.run())
+        await asyncio.sleep(0.2)
+        # reports until a refit ended in the worker and a tick took it in (a refit's fit
+        # is taken in by the next tick with reports)
+        for step in steps:
+            for rep in step:
+                await feeder.publish(keys.measurement(rep.vehicle, 1), encode(rep))
+            await asyncio.sleep(0.05)
+            if svc.stats().get("calibration_refits", 0):
+                break
+        stats = svc.stats()
+        assert len(_children()) == 1  # the worker
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        assert not svc.refitter.started and _children() == []  # stopped with the service
+        return stats
+
+    stats = asyncio.run(scenario())
+    assert stats["refit_workers_started"] == 1 and stats["refits_done"] >= 1
+    assert stats["calibration_refits"] >= 1 and stats.get("refit_worker_crashes", 0) == 0

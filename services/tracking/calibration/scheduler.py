@@ -12,6 +12,14 @@ before ``n / 2`` new ones; once converged, after ``max(every, b n)`` reports rec
 shadow pipeline follows only the vehicles whose ``crc32(id) / 2^32 < 1 / b``, which renews
 the stored reports about once per interval. A refit that does not converge restarts the
 schedule. Refits need at least 50 stored reports.
+
+Where a refit runs (``worker``): without a ``Refitter``, in the step that makes it due, as
+above; with one, off the tracking loop: the step submits a copy of the calibrator and the
+first step (or ``collect``) after the fit is ready adopts it
+(``OnlineChannelCalibrator.adopt``, the same checks), so the schedule counts from the
+submission, one refit at a time. A refit that failed (its worker died) changes nothing and
+the next one comes on schedule. A pending refit is not part of a snapshot:
+``import_state`` drops it and the schedule goes on.
 """
 
 from __future__ import annotations
@@ -133,7 +141,7 @@ class CalibrationScheduler:
         shadow, cal = self.shadow, self.calibrator
         if not reports:
             return None
-        done = self._collect()
+        done = self.collect()
         self.seen_since_refit += len(reports)
         followed = self._followed(reports)
         estimates = shadow.step(followed) if followed else []
@@ -159,8 +167,9 @@ class CalibrationScheduler:
         self.pending = self.refitter.submit(cal.refit_job())
         return done
 
-    def _collect(self) -> Refit | None:
-        """The pending refit if it is done, adopted."""
+    def collect(self) -> Refit | None:
+        """The pending refit if it is done, adopted (``observe`` does it first; a caller
+        may also between batches)."""
         pending, refitter = self.pending, self.refitter
         if pending is None or refitter is None or not pending.done():
             return None

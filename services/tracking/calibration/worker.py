@@ -1,12 +1,13 @@
 """Where self-calibration refits run: in the step, on a thread, or in a worker process.
 
 ``inline``: the step that makes a refit due runs it (``OnlineChannelCalibrator.refit``),
-so a run is deterministic; on a city-size site that step takes about a second. The live
+so a run is deterministic; on a city-size site that step takes seconds. The live
 service hands refits to a ``Refitter`` instead: the scheduler submits a copy of the
 calibrator (``refit_job``) and a later step adopts the fit once it is ready.
 
 A ``Refitter`` has one worker, started at the first refit: a thread (``"thread"``; the fit
-holds the GIL most of the time, so steps wait for it in slices) or a process
+shares the loop's GIL, which its large numpy operations release, so a step waits for it
+in slices) or a process
 (``"process"``, the default: spawned, not forked from a process that runs a bus, and
 niced by ``nice`` so that on a busy machine the tracking loop goes first). A worker that
 dies breaks its pool: the refit it ran fails, the pool is replaced (counted
