@@ -31,6 +31,7 @@ __all__ = [
     "CONFIDENCE_CHI2_95",
     "MAX_FRAME_ITEMS",
     "SCHEMA_VERSION",
+    "Contract",
     "ContractError",
     "GroundTruth",
     "GuidanceAnswer",
@@ -75,7 +76,9 @@ class ContractError(ValueError):
         self.detail = detail
 
 
-class _Contract(BaseModel):
+class Contract(BaseModel):
+    """The base of every wire contract: frozen, no unknown fields, the version as sent."""
+
     model_config = ConfigDict(frozen=True, extra="forbid", strict=False, allow_inf_nan=False)
 
     @field_validator("v", mode="before", check_fields=False)
@@ -88,14 +91,14 @@ class _Contract(BaseModel):
         return value
 
 
-class RssiReading(_Contract):
+class RssiReading(Contract):
     """The signal strength one base station received from one spot sensor."""
 
     sensor: Identifier
     rssi_dbm: Dbm = Field(description="Received signal strength, dBm")
 
 
-class RssiReport(_Contract):
+class RssiReport(Contract):
     """What a vehicle's base station heard in one listening window."""
 
     v: Literal[1] = 1
@@ -121,7 +124,7 @@ class RssiReport(_Contract):
     )
 
 
-class OccupancyReport(_Contract):
+class OccupancyReport(Contract):
     """A spot sensor's occupancy state and battery voltage."""
 
     v: Literal[1] = 1
@@ -150,7 +153,7 @@ class OccupancyReport(_Contract):
 TrackStatus = Literal["tentative", "confirmed", "coasting"]
 
 
-class TrackEstimate(_Contract):
+class TrackEstimate(Contract):
     """A vehicle's estimated state after one processed report (or one coasting step).
 
     ``x_m`` is east and ``y_m`` north of the site origin in its local tangent plane;
@@ -214,7 +217,7 @@ class TrackEstimate(_Contract):
 MAX_FRAME_ITEMS = 10_000
 
 
-class TrackFrame(_Contract):
+class TrackFrame(Contract):
     """The estimates one tracking shard produced in one tick, in one message.
 
     ``ts_ms`` is when the shard published it (its clock); each estimate keeps its own time.
@@ -240,7 +243,7 @@ class TrackFrame(_Contract):
     )
 
 
-class GroundTruth(_Contract):
+class GroundTruth(Contract):
     """A simulated vehicle's true state at the time of one of its reports."""
 
     v: Literal[1] = 1
@@ -255,7 +258,7 @@ class GroundTruth(_Contract):
     along_m: float | None = None
 
 
-class Reject(_Contract):
+class Reject(Contract):
     """A field message the gateway refused, and why (published on the reject key)."""
 
     v: Literal[1] = 1
@@ -290,7 +293,7 @@ ZoneStatusName = Literal["spacesAvailable", "almostFull", "full"]
 TrendName = Literal["increasing", "decreasing", "stable"]
 
 
-class SpotState(_Contract):
+class SpotState(Contract):
     """A spot's status after a change (parking to everyone)."""
 
     v: Literal[1] = 1
@@ -301,7 +304,7 @@ class SpotState(_Contract):
     cause: str = Field(max_length=32)
 
 
-class ZoneState(_Contract):
+class ZoneState(Contract):
     """A zone's counts, DATEX II-style status and trend."""
 
     v: Literal[1] = 1
@@ -317,14 +320,14 @@ class ZoneState(_Contract):
     ts_ms: EpochMs
 
 
-class PanelLineState(_Contract):
+class PanelLineState(Contract):
     zone: Identifier
     arrow: Literal["left", "right", "straight"]
     free: int = Field(ge=0)
     status: ZoneStatusName
 
 
-class PanelState(_Contract):
+class PanelState(Contract):
     """What a guidance panel shows."""
 
     v: Literal[1] = 1
@@ -334,7 +337,7 @@ class PanelState(_Contract):
     ts_ms: EpochMs
 
 
-class GuidanceAnswer(_Contract):
+class GuidanceAnswer(Contract):
     """The best free spot for a vehicle, the route to it, and the hold on it."""
 
     v: Literal[1] = 1
@@ -350,7 +353,7 @@ class GuidanceAnswer(_Contract):
     hold_expires_ms: EpochMs | None
 
 
-class OccupancyEntry(_Contract):
+class OccupancyEntry(Contract):
     """An accepted occupancy report as the gateway publishes it: numbered in its journal.
 
     ``epoch`` names one run of gateway ``gateway`` (it changes when the gateway restarts);
@@ -365,7 +368,7 @@ class OccupancyEntry(_Contract):
     report: OccupancyReport
 
 
-class JournalHead(_Contract):
+class JournalHead(Contract):
     """A gateway's heartbeat: the newest entry of its journal (0 before any)."""
 
     v: Literal[1] = 1
@@ -375,7 +378,7 @@ class JournalHead(_Contract):
     ts_ms: EpochMs
 
 
-class JournalPage(_Contract):
+class JournalPage(Contract):
     """A gateway's answer to a journal query: the entries after ``after``, in order.
 
     ``complete`` says whether ``entries`` is every entry after ``after`` (up to ``head``,

@@ -25,10 +25,10 @@ from typing import Annotated, Literal, Protocol
 
 import msgspec
 import orjson
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import ConfigDict, Field
 from pydantic.config import JsonDict
 
-from shared.contracts import RssiReport
+from shared.contracts import Contract, RssiReport
 from shared.ids import Identifier
 
 __all__ = [
@@ -52,15 +52,7 @@ __all__ = [
 FRAME_VERSION = 1
 
 
-class _Frame(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid", strict=False, allow_inf_nan=False)
-
-    @field_validator("v", mode="before", check_fields=False)
-    @classmethod
-    def _version_is_an_integer(cls, value: object) -> object:
-        if type(value) is not int:
-            raise ValueError("v must be the integer 1")
-        return value
+_Frame = Contract  # frozen, no unknown fields, ``v`` taken as sent
 
 
 _EXAMPLE_REPORT: JsonDict = {
