@@ -210,11 +210,9 @@ class Verdict:
         return self.reason is not None and not is_identifier(self.reject_source)
 
 
-def classify_frame(source: str, payload: bytes, *, limits: GatewayLimits = LIMITS) -> Verdict:
-    """The refusal a whole station frame on ``field/rssi-frame/<source>`` must get, or
-    ``Verdict(None)`` when it is a frame (its items are then each a report, ``classify``).
-    """
-    if len(payload) > limits.max_frame_bytes:
+def _json_object(source: str, payload: bytes, max_bytes: int) -> dict[str, Any] | Verdict:
+    """The payload as a JSON object, or the refusal of its size, its JSON or its shape."""
+    if len(payload) > max_bytes:
         return Verdict(Reason.OVERSIZED, source)
     try:
         raw = orjson.loads(payload)
@@ -222,6 +220,16 @@ def classify_frame(source: str, payload: bytes, *, limits: GatewayLimits = LIMIT
         return Verdict(Reason.MALFORMED_JSON, source)
     if not isinstance(raw, dict):
         return Verdict(Reason.NOT_AN_OBJECT, source)
+    return raw
+
+
+def classify_frame(source: str, payload: bytes, *, limits: GatewayLimits = LIMITS) -> Verdict:
+    """The refusal a whole station frame on ``field/rssi-frame/<source>`` must get, or
+    ``Verdict(None)`` when it is a frame (its items are then each a report, ``classify``).
+    """
+    raw = _json_object(source, payload, limits.max_frame_bytes)
+    if isinstance(raw, Verdict):
+        return raw
     station, reports = raw.get("station"), raw.get("reports")
     if (
         set(raw) != {"v", "station", "reports"}
@@ -258,14 +266,9 @@ def classify(
     clock anywhere in ``[now_ms, now_ms + horizon_ms]`` (whether it is accepted then
     depends on the sequence numbers seen before: no hostile message).
     """
-    if len(payload) > limits.max_payload_bytes:
-        return Verdict(Reason.OVERSIZED, source)
-    try:
-        raw = orjson.loads(payload)
-    except orjson.JSONDecodeError:
-        return Verdict(Reason.MALFORMED_JSON, source)
-    if not isinstance(raw, dict):
-        return Verdict(Reason.NOT_AN_OBJECT, source)
+    raw = _json_object(source, payload, limits.max_payload_bytes)
+    if isinstance(raw, Verdict):
+        return raw
     try:
         model = validate(RssiReport if kind == "rssi" else OccupancyReport, raw)
     except ContractError:

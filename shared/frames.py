@@ -55,14 +55,7 @@ FRAME_VERSION = 1
 _Frame = Contract  # frozen, no unknown fields, ``v`` taken as sent
 
 
-_EXAMPLE_REPORT: JsonDict = {
-    "v": 1,
-    "station": "obu-17",
-    "vehicle": "car-17",
-    "seq": 42,
-    "ts_ms": 1765533600123,
-    "readings": [{"sensor": "S01", "rssi_dbm": -67.5}],
-}
+_EXAMPLE_REPORT: JsonDict = RssiReport.model_json_schema()["examples"][0]
 
 
 class StationFrame(_Frame):
