@@ -36,7 +36,7 @@ from rich.table import Table
 from services.launcher import Platform, ServiceSpec
 from services.runtime.bus import BusSettings
 from services.runtime.bus.zenoh_bus import ZenohBus
-from shared.contracts import track_frame_bytes
+from shared.frames import track_frame_bytes
 from shared.keys import SiteKeys
 from shared.site import Site, load_site
 

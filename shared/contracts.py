@@ -10,10 +10,8 @@ Times are UTC epoch milliseconds (``ts_ms``); units are in the field names.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from typing import Annotated, Any, Literal, TypeVar
+from typing import Annotated, Literal, TypeVar
 
-import msgspec
 import orjson
 from pydantic import (
     BaseModel,
@@ -52,9 +50,6 @@ __all__ = [
     "confidence_radius_m",
     "decode",
     "encode",
-    "frame_bytes",
-    "frame_items",
-    "track_frame_bytes",
     "validate",
 ]
 
@@ -400,43 +395,6 @@ class JournalPage(Contract):
 def encode(message: BaseModel) -> bytes:
     """Serialise a contract to its JSON wire form."""
     return orjson.dumps(message.model_dump(mode="json"))
-
-
-_FRAME_DECODERS: dict[str, msgspec.json.Decoder[Any]] = {}
-
-
-def frame_items(payload: bytes, items: str, *, max_items: int = MAX_FRAME_ITEMS) -> list[bytes]:
-    """The raw JSON of each item of a frame's ``items`` array, not decoded, so that each is
-    checked on its own; a payload that is not such a frame raises ``ContractError``."""
-    decoder = _FRAME_DECODERS.get(items)
-    if decoder is None:
-        frame_type = msgspec.defstruct(
-            f"_Frame_{items}", [("v", int), (items, list[msgspec.Raw])], forbid_unknown_fields=False
-        )
-        decoder = _FRAME_DECODERS[items] = msgspec.json.Decoder(frame_type)
-    try:
-        frame = decoder.decode(payload)
-    except msgspec.ValidationError as exc:
-        raise ContractError("schema", str(exc)) from exc
-    except msgspec.DecodeError as exc:
-        raise ContractError("malformed_json", str(exc)) from exc
-    if frame.v != SCHEMA_VERSION:
-        raise ContractError("schema", f"v: {frame.v} is not {SCHEMA_VERSION}")
-    raws: list[msgspec.Raw] = getattr(frame, items)
-    if len(raws) > max_items:
-        raise ContractError("schema", f"{items}: {len(raws)} items > {max_items}")
-    return [bytes(r) for r in raws]
-
-
-def frame_bytes(header: dict[str, object], items: str, encoded: Sequence[bytes]) -> bytes:
-    """A frame's JSON from its header fields and its items already encoded (no re-encode)."""
-    head = orjson.dumps({**header, "v": SCHEMA_VERSION})
-    return b"".join((head[:-1], b',"', items.encode(), b'":[', b",".join(encoded), b"]}"))
-
-
-def track_frame_bytes(shard: int, ts_ms: int, estimates: Sequence[bytes]) -> bytes:
-    """A ``TrackFrame``'s JSON from its estimates already encoded."""
-    return frame_bytes({"shard": shard, "ts_ms": ts_ms}, "estimates", estimates)
 
 
 def decode(kind: type[M], payload: bytes | str) -> M:

@@ -21,14 +21,14 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Sequence
-from typing import Annotated, Literal, Protocol
+from typing import Annotated, Any, Literal, Protocol
 
 import msgspec
 import orjson
 from pydantic import ConfigDict, Field
 from pydantic.config import JsonDict
 
-from shared.contracts import Contract, RssiReport
+from shared.contracts import MAX_FRAME_ITEMS, SCHEMA_VERSION, Contract, ContractError, RssiReport
 from shared.ids import Identifier
 
 __all__ = [
@@ -42,11 +42,13 @@ __all__ = [
     "RssiLike",
     "StationFrame",
     "decode_meas_frame",
+    "frame_items",
     "join_frame",
     "meas_frame",
     "meas_frame_head",
     "meas_reports",
     "station_frame",
+    "track_frame_bytes",
 ]
 
 FRAME_VERSION = 1
@@ -205,9 +207,41 @@ def meas_reports(payload: bytes) -> tuple[list[AcceptedRssi], int]:
     return good, len(raw.reports) - len(good)
 
 
-def join_frame(head: bytes, items: Sequence[bytes]) -> bytes:
-    """``{<head>,"reports":[<item>,...]}``: items already JSON, joined as they are."""
-    return b"{" + head + b',"reports":[' + b",".join(items) + b"]}"
+def join_frame(head: bytes, items: Sequence[bytes], field: str = "reports") -> bytes:
+    """``{<head>,"<field>":[<item>,...]}``: items already JSON, joined as they are."""
+    return b"{" + head + b',"' + field.encode() + b'":[' + b",".join(items) + b"]}"
+
+
+def track_frame_bytes(shard: int, ts_ms: int, estimates: Sequence[bytes]) -> bytes:
+    """A ``TrackFrame`` (``shared.contracts``) of estimates already encoded."""
+    head = b'"v":1,"shard":%d,"ts_ms":%d' % (int(shard), int(ts_ms))
+    return join_frame(head, estimates, "estimates")
+
+
+_FRAME_DECODERS: dict[str, msgspec.json.Decoder[Any]] = {}
+
+
+def frame_items(payload: bytes, items: str, *, max_items: int = MAX_FRAME_ITEMS) -> list[bytes]:
+    """The raw JSON of each item of a frame's ``items`` array, not decoded, so that each is
+    checked on its own; a payload that is not such a frame raises ``ContractError``."""
+    decoder = _FRAME_DECODERS.get(items)
+    if decoder is None:
+        frame_type = msgspec.defstruct(
+            f"_Frame_{items}", [("v", int), (items, list[msgspec.Raw])], forbid_unknown_fields=False
+        )
+        decoder = _FRAME_DECODERS[items] = msgspec.json.Decoder(frame_type)
+    try:
+        frame = decoder.decode(payload)
+    except msgspec.ValidationError as exc:
+        raise ContractError("schema", str(exc)) from exc
+    except msgspec.DecodeError as exc:
+        raise ContractError("malformed_json", str(exc)) from exc
+    if frame.v != SCHEMA_VERSION:
+        raise ContractError("schema", f"v: {frame.v} is not {SCHEMA_VERSION}")
+    raws: list[msgspec.Raw] = getattr(frame, items)
+    if len(raws) > max_items:
+        raise ContractError("schema", f"{items}: {len(raws)} items > {max_items}")
+    return [bytes(r) for r in raws]
 
 
 def meas_frame_head(gateway: str) -> bytes:

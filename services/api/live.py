@@ -30,7 +30,7 @@ import orjson
 from services.api.hub import Hub
 from services.api.metrics import ApiMetrics
 from services.runtime.bus import Bus, LivelinessEvent, Sample, Subscription
-from shared.contracts import frame_items
+from shared.frames import frame_items
 from shared.keys import SiteKeys
 
 __all__ = ["LiveState", "VehicleEntry"]

@@ -80,8 +80,8 @@ from shared.contracts import (
     TrackEstimate,
     decode,
     encode,
-    frame_items,
 )
+from shared.frames import frame_items
 from shared.keys import KeySpaceError, SiteKeys, parse_alive, parse_state_query, selector
 from shared.replies import (
     AuditEntry,

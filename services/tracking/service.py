@@ -68,8 +68,8 @@ from services.tracking.snapshot import (
     write_snapshot,
 )
 from services.tracking.tracker import Tracker, TrackerConfig
-from shared.contracts import TrackEstimate, encode, track_frame_bytes
-from shared.frames import RssiLike, meas_reports
+from shared.contracts import TrackEstimate, encode
+from shared.frames import RssiLike, meas_reports, track_frame_bytes
 from shared.keys import KeySpaceError, SiteKeys, parse_candidate
 from shared.site import Site
 

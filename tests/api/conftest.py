@@ -23,7 +23,7 @@ from services.api.settings import ApiSettings
 from services.parking.service import ParkingService
 from services.parking.store import make_engine, migrate
 from services.runtime.bus import MemoryBus, MemoryNetwork
-from shared.contracts import track_frame_bytes
+from shared.frames import track_frame_bytes
 from shared.keys import SiteKeys
 from shared.site import load_site
 

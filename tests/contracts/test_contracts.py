@@ -21,6 +21,7 @@ from shared.contracts import (
     decode,
     encode,
 )
+from shared.frames import frame_items, track_frame_bytes
 
 SNAPSHOTS = Path(__file__).parent / "schemas"
 CONTRACTS = [
@@ -218,12 +219,12 @@ EXAMPLE_ESTIMATE = TrackEstimate.model_validate(TrackEstimate.model_json_schema(
 
 def test_a_track_frame_joins_encoded_estimates_into_its_contract() -> None:
     one, two = encode(EXAMPLE_ESTIMATE), encode(EXAMPLE_ESTIMATE.model_copy(update={"x_m": 1.0}))
-    payload = contracts.track_frame_bytes(3, 1765533600140, [one, two])
+    payload = track_frame_bytes(3, 1765533600140, [one, two])
     frame = decode(contracts.TrackFrame, payload)
     assert (frame.v, frame.shard, frame.ts_ms) == (1, 3, 1765533600140)
     assert [e.x_m for e in frame.estimates] == [31.2, 1.0]
-    assert contracts.frame_items(payload, "estimates") == [one, two]
-    empty = contracts.track_frame_bytes(0, 0, [])
+    assert frame_items(payload, "estimates") == [one, two]
+    empty = track_frame_bytes(0, 0, [])
     assert decode(contracts.TrackFrame, empty).estimates == ()
 
 
@@ -242,14 +243,14 @@ def test_a_payload_that_is_not_a_frame_is_refused_with_a_reason(
     payload: bytes, reason: str
 ) -> None:
     with pytest.raises(ContractError) as info:
-        contracts.frame_items(payload, "estimates")
+        frame_items(payload, "estimates")
     assert info.value.reason == reason
 
 
 def test_a_frame_hands_over_its_items_undecoded_so_each_is_checked_alone() -> None:
     good = encode(EXAMPLE_ESTIMATE)
     payload = b'{"v": 1, "shard": 0, "estimates": [' + good + b', 7, {"vehicle": ""}]}'
-    items = contracts.frame_items(payload, "estimates")
+    items = frame_items(payload, "estimates")
     assert items[0] == good and items[1:] == [b"7", b'{"vehicle": ""}']
     assert decode(TrackEstimate, items[0]) == EXAMPLE_ESTIMATE
     for bad in items[1:]:
@@ -257,4 +258,4 @@ def test_a_frame_hands_over_its_items_undecoded_so_each_is_checked_alone() -> No
             decode(TrackEstimate, bad)
     many = b'{"v": 1, "estimates": [' + b",".join([b"1"] * 11) + b"]}"
     with pytest.raises(ContractError, match="11 items > 10"):
-        contracts.frame_items(many, "estimates", max_items=10)
+        frame_items(many, "estimates", max_items=10)

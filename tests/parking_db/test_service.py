@@ -22,8 +22,8 @@ from shared.contracts import (
     SpotState,
     ZoneState,
     decode,
-    track_frame_bytes,
 )
+from shared.frames import track_frame_bytes
 from shared.keys import SiteKeys, selector
 from shared.replies import Refusal, RefusalCode
 from shared.site import load_site
