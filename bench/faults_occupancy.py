@@ -351,10 +351,14 @@ def _verify(
     }
 
 
-def _sync(fault: Fault) -> Callable[[Path, Console], ScenarioResult]:
-    def run(work: Path, console: Console) -> ScenarioResult:
+def _sync(fault: Fault) -> Callable[..., ScenarioResult]:
+    def run(
+        work: Path, console: Console, *, before_s: float = 3.0, after_s: float = 3.0
+    ) -> ScenarioResult:
+        """The scenario with ``before_s`` of traffic before the fault and ``after_s`` after
+        the service is back."""
         work.mkdir(parents=True, exist_ok=True)
-        return asyncio.run(_scenario(work, console, fault))
+        return asyncio.run(_scenario(work, console, fault, before_s=before_s, after_s=after_s))
 
     run.__name__ = fault.replace("-", "_")
     return run

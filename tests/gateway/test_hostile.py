@@ -203,7 +203,10 @@ def test_the_gateway_publishes_a_reject_for_every_odd_source_item(site: Site) ->
 
 @pytest.mark.timeout(180)
 def test_storm_through_the_real_gateway_refuses_every_bad_message_and_loses_nothing() -> None:
-    f = hostile.run_hostile(n_bad=10_000, rate_hz=300.0, seed=0, include_odd_sources=True)
+    # twice the bench's default rates: the storm takes 5 s
+    f = hostile.run_hostile(
+        n_bad=10_000, rate_hz=600.0, bad_rate_hz=2_000.0, seed=0, include_odd_sources=True
+    )
     assert f["crashes"] == 0 and f["gateway_alive_after"] and f["gateway_exit_code"] == 0
     assert f["accepts_after_storm"]
     # the bad messages, and the bad reports of the station frames (each refused alone)

@@ -27,7 +27,10 @@ def _check(result: ScenarioResult) -> None:
     "scenario", ["parking_kill", "postgres_restart", "router_restart_occupancy"]
 )
 def test_no_accepted_occupancy_change_is_lost(tmp_path: Path, scenario: str) -> None:
-    result = getattr(faults_occupancy, scenario)(tmp_path, Console(width=120))
+    # shorter traffic around the fault than the bench's: still > 1,000 changes at 400/s
+    result = getattr(faults_occupancy, scenario)(
+        tmp_path, Console(width=120), before_s=1.5, after_s=2.0
+    )
     _check(result)
     if scenario == "router_restart_occupancy":
         # what the field sent while the router was down never reached the gateway

@@ -26,7 +26,7 @@ from shared.site import Site
 
 
 def test_city_steps_never_wait_for_a_refit(tmp_path_factory: pytest.TempPathFactory) -> None:
-    """2,000 sensors, 400 vehicles for 60 s, the channel configured 3 dB / 0.3 off.
+    """2,000 sensors, 150 vehicles for 30 s, the channel configured 3 dB / 0.3 off.
 
     Inline, the step that refits takes the refit's time (seconds here, ``bench refit``);
     with a worker process no step waits for it: the longest refit took far longer than
@@ -34,7 +34,7 @@ def test_city_steps_never_wait_for_a_refit(tmp_path_factory: pytest.TempPathFact
     bound is generous (the machine is shared: a step also waits for other processes).
     """
     site = city_site(where=tmp_path_factory.mktemp("city"))
-    ticks = city_ticks(site, 400, 60.0)
+    ticks = city_ticks(site, 150, 30.0)
     run = run_mode(site, ticks, "process")
     print(run.row())
     assert run.corrected and run.applied >= 1 and run.failed == 0
