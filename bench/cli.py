@@ -145,7 +145,7 @@ def bench_e2e(
     vehicles: Annotated[
         int, typer.Option(min=1, help="Simulated vehicles, 1 report/s each")
     ] = 5000,
-    duration: Annotated[float, typer.Option(min=3.0, help="Seconds of traffic")] = 30.0,
+    duration: Annotated[float, typer.Option(min=3.0, help="Seconds of traffic")] = 60.0,
     shards: Annotated[int, typer.Option(min=1, help="Tracking shards")] = 2,
     self_calibrate: Annotated[
         bool,
@@ -154,6 +154,13 @@ def bench_e2e(
     stages: Annotated[
         bool, typer.Option("--stages", help="Also time the gateway and tracking outputs")
     ] = False,
+    stations: Annotated[
+        int,
+        typer.Option(min=0, help="Roadside stations carrying the reports (0: each unit alone)"),
+    ] = 20,
+    frame_ms: Annotated[
+        float, typer.Option(min=0.0, help="A station's reports of this window in one frame")
+    ] = 20.0,
 ) -> None:
     """The whole platform: report publish to position on a WebSocket, and messages lost."""
     from bench.e2e import run as run_e2e
@@ -166,6 +173,8 @@ def bench_e2e(
             console=err,
             self_calibrate=self_calibrate,
             stages=stages,
+            stations=stations,
+            frame_ms=frame_ms,
         )
     )
 

@@ -4,9 +4,12 @@ Router, gateway, two tracking shards, parking and the API each run as their own 
 a generated city grid (2,000 spots). The bench process is the field: ``vehicles``
 simulated vehicles (the simulator's trajectories and radio channel, computed before the
 clock starts), each reporting once a second, spread evenly over the second, every report
-stamped with the wall clock at its publish; and spot sensors changing state (a mean dwell
-of five minutes a spot). A second process is an operator's WebSocket client on every
-vehicle's estimates: the latency of a report is the time from its publish to its position
+stamped with the wall clock when its unit sends it; their reports go through ``stations``
+roadside base stations (``field.frames.Relays``), each publishing what it collected in
+``frame_ms`` as one station frame (``stations=0``: every report alone, from its vehicle's
+own unit); and spot sensors changing state (a mean dwell of five minutes a spot). A
+second process is an operator's WebSocket client on every vehicle's estimates: the latency
+of a report is the time from its unit's send (a frame's wait included) to its position
 arriving there.
 
 Lost: reports published that never arrived as a position, less those the tracker accounted
@@ -34,6 +37,7 @@ from rich.table import Table
 
 from bench import cpu
 from bench.api import _pct, bench_platform
+from field.frames import Relays, StationFrames
 from services.console import phase
 from services.launcher import ServiceSpec
 from services.runtime.bus import BusError, BusSettings
@@ -61,13 +65,15 @@ def _schedule(
 
 def run(
     vehicles: int = 5000,
-    duration_s: float = 30.0,
+    duration_s: float = 60.0,
     spots: int = 2000,
     shards: int = 2,
     seed: int = 0,
     console: Console | None = None,
     self_calibrate: bool = True,
     stages: bool = False,
+    stations: int = 20,
+    frame_ms: float = 20.0,
 ) -> dict[str, Any]:
     from field.grid import generate_grid_for_spots, write_site
 
@@ -98,10 +104,18 @@ def run(
         ),
     ]
     with bench_platform(tmp, site_path, field_side) as (endpoint, url):
-        result = asyncio.run(_bench(site, endpoint, url, schedule, shards, console, stages))
-    result["vehicles"] = vehicles
-    result["self_calibrate"] = self_calibrate
-    return result
+        result = asyncio.run(
+            _bench(site, endpoint, url, schedule, console, stages, stations, frame_ms)
+        )
+    return {
+        **result,
+        "vehicles": vehicles,
+        "duration_s": len(schedule),
+        "self_calibrate": self_calibrate,
+        "shards": shards,
+        "stations": stations,
+        "frame_ms": frame_ms,
+    }
 
 
 async def _bench(
@@ -109,9 +123,10 @@ async def _bench(
     endpoint: str,
     url: str,
     schedule: list[list[dict[str, Any]]],
-    shards: int,
     console: Console,
-    stages: bool = False,
+    stages: bool,
+    stations: int,
+    frame_ms: float,
 ) -> dict[str, Any]:
     keys = SiteKeys(site.id)
     async with httpx.AsyncClient(base_url=url) as http:
@@ -148,14 +163,17 @@ async def _bench(
     stage_ms: dict[str, list[float]] = {"gateway out": [], "tracking out": []}
     watchers: list[asyncio.Task[None]] = []
     if stages:  # the delay to each stage's output too (costs this process some CPU)
-        for name, expr in (("gateway out", keys.measurements()), ("tracking out", keys.tracks())):
+        outputs = (
+            ("gateway out", keys.measurements(), "reports"),
+            ("tracking out", keys.track_frames(), "estimates"),
+        )
+        for name, expr, field in outputs:
             sub = bus.subscribe(expr, queue_size=1_000_000)
 
-            async def watch(sub: Any = sub, name: str = name) -> None:
+            async def watch(sub: Any = sub, name: str = name, field: str = field) -> None:
                 async for sample in sub:
                     now = time.time_ns() / 1e6
-                    doc = orjson.loads(sample.payload)  # a measurement frame, or an estimate
-                    for item in doc.get("reports", (doc,)):
+                    for item in orjson.loads(sample.payload)[field]:  # a frame's items
                         stage_ms[name].append(now - item["ts_ms"])
 
             watchers.append(asyncio.create_task(watch()))
@@ -180,6 +198,8 @@ async def _bench(
             await spot(s)
         await asyncio.sleep(2.0)
         console.print(f"feeding {len(schedule[0])} reports a second for {duration} s ...")
+        frames = StationFrames(bus, keys, frame_ms if stations else 0.0)
+        relay = Relays(stations).relay if stations else None
         cpu_before = cpu.snapshot()
         start = time.monotonic()
         changes_per_s = len(sensors) / 300.0
@@ -189,18 +209,21 @@ async def _bench(
                 for i, payload in enumerate(second):
                     at = start + k + i / n
                     delay = at - time.monotonic()
-                    if delay > 0:
-                        await asyncio.sleep(delay)
-                    else:
+                    if delay > 0.001:  # (sub-millisecond waits: sent at once)
+                        await frames.sleep_until(at)
+                    elif delay < 0:
                         late_s = max(late_s, -delay)
                     payload["ts_ms"] = wall_ms()
-                    await bus.publish(keys.rssi_report(payload["station"]), orjson.dumps(payload))
+                    if relay is not None:
+                        payload = relay(payload)
+                    await frames.add(payload["station"], orjson.dumps(payload))
                     sent_rssi += 1
                 advance()
                 for _ in range(rng.poisson(changes_per_s)):
                     sensor = sensors[int(rng.integers(len(sensors)))]
                     occupied[sensor] = not occupied[sensor]
                     await spot(sensor)
+        await frames.flush()
         feed_s = time.monotonic() - start
         cpu_feed = cpu.diff(cpu_before, cpu.snapshot())
         # the tail: until every stage has caught up (or two minutes); a saturated platform
@@ -239,6 +262,8 @@ async def _bench(
         "vehicles": 0,
         "reports": sent_rssi,
         "occupancy_reports": sent_occ,
+        "station_frames": frames.frames,
+        "reports_alone": frames.singles,
         "feed_s": round(feed_s, 2),
         "drain_s": round(drain_s, 2),
         "feeder_max_late_ms": round(late_s * 1000, 1),

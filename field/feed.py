@@ -5,7 +5,9 @@ at the pace of the scenario (``speed`` x real time), stamped with the wall clock
 station has within ``frame_ms`` goes out as one station frame, a lone report on its own
 (``field.frames.StationFrames``; ``frame_ms=0``: every report alone). In the simulator
 each vehicle is its own station, reporting once a ``report_period_s``, so a window of
-20 ms holds a frame only when the period is that short. Spot sensors publish an occupancy
+20 ms holds a frame only when the period is that short; with ``relays`` the vehicles'
+reports go through that many roadside stations instead (``field.frames.Relays``), each
+of which frames many vehicles' reports. Spot sensors publish an occupancy
 report at start, then spots change state at random (a mean dwell per spot) with one report
 per change, each sensor with its own ``seq``. Ground truth is published too, on
 ``.../sim/truth/<vehicle>``, for tests and the dashboard. The feed ends after
@@ -21,7 +23,7 @@ from collections import Counter
 import numpy as np
 import orjson
 
-from field.frames import StationFrames
+from field.frames import Relays, StationFrames
 from field.simulator.scenario import random_scenario, simulate_payloads
 from services.runtime.bus import Bus
 from services.runtime.clock import wall_ms
@@ -43,6 +45,7 @@ async def feed(
     occupancy: bool = True,
     start_within_s: float = 5.0,
     frame_ms: float = 20.0,
+    relays: int = 0,
 ) -> Counter[str]:
     """Publish until the scenario ends; returns what was sent, by kind."""
     if speed <= 0:
@@ -59,6 +62,7 @@ async def feed(
     seqs = dict.fromkeys(sensors, 0)
     sent: Counter[str] = Counter()
     frames = StationFrames(bus, keys, frame_ms)
+    relay = Relays(relays).relay if relays else None
     loop_start = time.monotonic()
 
     async def occupancy_report(sensor: str, ts_ms: int) -> None:
@@ -95,6 +99,8 @@ async def feed(
         if speed != 1.0:  # stamp on the wall clock when running faster or slower
             payload = {**payload, "ts_ms": start_ms + int(t_ms / speed)}
         if kind == "rssi":
+            if relay is not None:
+                payload = relay(payload)
             await frames.add(payload["station"], orjson.dumps(payload))
         elif kind == "truth":
             await bus.publish(keys.sim_truth(payload["vehicle"]), orjson.dumps(payload))

@@ -6,18 +6,24 @@ when it holds more than one report, or the report alone on ``field/rssi/<station
 ``sleep_until`` is the pacing sleep of a feeder: when the window ends before the feeder
 would wake, what is held goes out first, so no report waits longer than the window. With
 ``window_ms=0`` every report goes out alone, at once (single-report publishing).
+
+``Relays`` are roadside base stations that carry the reports of in-vehicle units: at a
+vehicle's first report it is given one of ``count`` stations (``rsu-0`` ...), in turn, and
+keeps it; each station numbers what it forwards with its own ``seq``. A station then
+collects many vehicles' reports in a window, so frames form at 1 report a second a vehicle.
 """
 
 from __future__ import annotations
 
 import asyncio
 import time
+from typing import Any
 
 from services.runtime.bus import Bus
 from shared.frames import station_frame
 from shared.keys import SiteKeys
 
-__all__ = ["StationFrames"]
+__all__ = ["Relays", "StationFrames"]
 
 
 class StationFrames:
@@ -80,3 +86,27 @@ class StationFrames:
         else:
             await self.bus.publish(self.keys.rssi_frame(station), station_frame(station, reports))
             self.frames += 1
+
+
+class Relays:
+    """Roadside base stations forwarding in-vehicle units' reports (module doc)."""
+
+    def __init__(self, count: int, prefix: str = "rsu") -> None:
+        if count < 1:
+            raise ValueError("count must be >= 1")
+        self.stations = [f"{prefix}-{k}" for k in range(count)]
+        self._of: dict[str, str] = {}
+        self._seq = dict.fromkeys(self.stations, -1)
+
+    def station_of(self, vehicle: str) -> str:
+        """The station that carries ``vehicle``'s reports."""
+        station = self._of.get(vehicle)
+        if station is None:
+            station = self._of[vehicle] = self.stations[len(self._of) % len(self.stations)]
+        return station
+
+    def relay(self, payload: dict[str, Any]) -> dict[str, Any]:
+        """The report as its station forwards it: the station's id and its next ``seq``."""
+        station = self.station_of(payload["vehicle"])
+        self._seq[station] += 1
+        return {**payload, "station": station, "seq": self._seq[station]}

@@ -405,6 +405,10 @@ def feed(
         float,
         typer.Option(min=0.0, help="A station's reports of this window in one frame (0: alone)"),
     ] = 20.0,
+    relays: Annotated[
+        int,
+        typer.Option(min=0, help="Roadside stations carrying the vehicles' reports (0: none)"),
+    ] = 0,
     connect: ConnectOpt = None,
 ) -> None:
     """Simulated base stations and spot sensors, publishing on the bus in real time."""
@@ -424,6 +428,7 @@ def feed(
             seed=seed,
             speed=speed,
             frame_ms=frame_ms,
+            relays=relays,
         )
         err.print(f"feed done: {dict(sent)}")
 
