@@ -15,7 +15,8 @@
    ``service.stats()`` is logged every ``settings.stats_interval_s``;
 7. a graceful stop: ``run()`` is cancelled (its ``finally`` blocks clean up), the final
    stats are logged, the token is withdrawn and the bus closed. Exit status 0, or 1 when
-   the service failed.
+   the service failed. A stop that takes longer than ``STOP_DUMP_S`` writes the stack of
+   every thread to stderr (``faulthandler``), so a hung stop shows where it hangs.
 
 A service is anything with ``async start()``, ``async run()`` and ``stats()`` (the
 ``Service`` protocol); its constructor only stores what it is given: start-up work belongs
@@ -34,6 +35,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import faulthandler
 import logging
 import signal
 from collections.abc import Awaitable, Callable, Coroutine, Mapping
@@ -47,7 +49,9 @@ from services.runtime.sites import resolve_site_path
 from shared.keys import SiteKeys
 from shared.site import Site, SiteError, load_site
 
-__all__ = ["Service", "open_bus", "run_service", "serve"]
+__all__ = ["STOP_DUMP_S", "Service", "open_bus", "run_service", "serve"]
+
+STOP_DUMP_S = 3.0  # a stop still under way after this long dumps every thread's stack
 
 
 class Service(Protocol):
@@ -113,8 +117,15 @@ def serve(
     async def runner() -> None:
         loop = asyncio.get_running_loop()
         stop = asyncio.Event()
+
+        def on_signal(sig: signal.Signals) -> None:
+            if not stop.is_set():
+                log.info("stopping", extra={"signal": sig.name})
+                faulthandler.dump_traceback_later(STOP_DUMP_S)
+            stop.set()
+
         for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, stop.set)
+            loop.add_signal_handler(sig, on_signal, sig)
         bus = await open_bus(lambda: ZenohBus.open(settings), stop, log)
         if bus is None:
             log.info("stopped before the bus opened")
@@ -139,6 +150,8 @@ def serve(
     except Exception:
         log.exception("service failed")
         return 1
+    finally:
+        faulthandler.cancel_dump_traceback_later()
     return 0
 
 

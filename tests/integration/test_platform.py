@@ -94,7 +94,7 @@ def platform(tmp_path: Path) -> Iterator[str]:
             procs, ["router", "gateway", "tracking-0", "tracking-1", "parking"], strict=True
         ):
             # a clean stop on SIGTERM, not a crash
-            assert p.returncode == 0, (name, (tmp_path / f"{name}.log").read_text()[-2000:])
+            assert p.returncode == 0, (name, (tmp_path / f"{name}.log").read_text()[-8000:])
 
 
 def test_reports_in_tracks_out_bad_input_refused(platform: str) -> None:

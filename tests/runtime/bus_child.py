@@ -15,6 +15,8 @@ Roles:
   still exit).
 - ``serve``: a service run by ``services.runtime.serve`` (which waits for the router if it
   is not up yet), holding a token on ``--key`` until SIGTERM; its exit status is serve's.
+- ``serve-stuck``: a service whose clean-up blocks for 1.5 s at its stop (the stack dump
+  of a hung stop comes after 0.5 s).
 
 Each prints ``READY`` once its declarations are made, and exits 0 when stdin closes.
 """
@@ -134,11 +136,33 @@ def serve_token(args: argparse.Namespace) -> int:
     return serve("child", main, settings)
 
 
+def serve_stuck(args: argparse.Namespace) -> int:
+    """The ``serve-stuck`` role: a service whose clean-up blocks for a while at its stop."""
+    from services.runtime import service
+    from services.runtime.logs import configure_logging
+
+    def stuck_in_cleanup() -> None:
+        time.sleep(1.5)
+
+    async def main(bus: Bus) -> None:
+        try:
+            say("READY")
+            await asyncio.Event().wait()
+        finally:
+            stuck_in_cleanup()  # blocks the loop, as a hung undeclare would
+
+    configure_logging("child")
+    service.STOP_DUMP_S = 0.5
+    settings = BusSettings(mode="client", connect=[args.connect], open_timeout_s=1)
+    return service.serve("child", main, settings)
+
+
 def main() -> int:
     """Parse the arguments and run the role."""
     parser = argparse.ArgumentParser()
     parser.add_argument(
-        "role", choices=["publish", "queryable", "token", "ticker", "leak", "serve"]
+        "role",
+        choices=["publish", "queryable", "token", "ticker", "leak", "serve", "serve-stuck"],
     )
     parser.add_argument("--connect", required=True)
     parser.add_argument("--key", required=True)
@@ -147,6 +171,8 @@ def main() -> int:
     args = parser.parse_args()
     if args.role == "serve":
         return serve_token(args)
+    if args.role == "serve-stuck":
+        return serve_stuck(args)
     return asyncio.run(run(args))
 
 

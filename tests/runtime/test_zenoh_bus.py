@@ -362,6 +362,20 @@ def test_a_service_waiting_for_its_router_stops_on_a_signal(spawn: Callable[...,
     assert "stopped before the bus opened" in service.stderr()
 
 
+def test_a_stop_that_hangs_writes_every_threads_stack(
+    router: Router, spawn: Callable[..., Child]
+) -> None:
+    service = spawn(*child_args("serve-stuck", router, "itest/k"))
+    service.expect("READY")
+    service.proc.send_signal(signal.SIGTERM)
+    assert service.proc.wait(WAIT_S) == 0, service.stderr()
+    err = service.stderr()
+    assert '"msg": "stopping"' in err and '"signal": "SIGTERM"' in err, err
+    # the dump names where the stop hung, and it came before the stop ended
+    assert "Timeout (0:00:00.500000)!" in err and "in stuck_in_cleanup" in err, err
+    assert err.index("in stuck_in_cleanup") < err.index('"msg": "stopped"'), err
+
+
 def test_a_process_that_leaves_its_bus_open_still_exits(
     router: Router, spawn: Callable[..., Child]
 ) -> None:
