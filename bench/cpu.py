@@ -2,9 +2,11 @@
 
 ``snapshot()`` reads ``utime + stime`` of this process and of every process below it;
 each is named by its command (``parkwise tracking ... --shard 1`` is ``tracking-1``, the
-bench's own children by their module). The difference of two snapshots is the CPU each
-spent in between, which benches divide by the messages they sent: a cost per message
-that holds whatever the machine's load, where a latency does not.
+bench's own children by their module, a ``multiprocessing`` worker after its parent:
+``tracking-1 worker`` for a shard's refit worker). The difference of two snapshots is
+the CPU each spent in between (a process started in between counts from its start),
+which benches divide by the messages they sent: a cost per message that holds whatever
+the machine's load, where a latency does not.
 """
 
 from __future__ import annotations
@@ -33,14 +35,25 @@ def process_seconds(pid: int) -> float:
     return 0.0 if st is None else st[1]
 
 
-def _name(pid: int) -> str:
-    """``tracking-1`` for ``python -m services.cli tracking ... --shard 1``, ``api_load sink``
-    for ``python -m bench.api_load sink ...``; else the program's name."""
+def _args(pid: int) -> list[str] | None:
     try:
         argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
     except OSError:
+        return None
+    return [a.decode(errors="replace") for a in argv if a]
+
+
+def _is_worker(args: list[str] | None) -> bool:
+    """A ``multiprocessing`` child (``python -c 'from multiprocessing.spawn import ...'``)."""
+    return bool(args) and "-c" in args[:-1] and "multiprocessing" in args[args.index("-c") + 1]
+
+
+def _name(pid: int) -> str:
+    """``tracking-1`` for ``python -m services.cli tracking ... --shard 1``, ``api_load sink``
+    for ``python -m bench.api_load sink ...``; else the program's name."""
+    args = _args(pid)
+    if args is None:
         return str(pid)
-    args = [a.decode(errors="replace") for a in argv if a]
     if "-m" not in args or args.index("-m") + 1 >= len(args):
         return Path(args[0]).name if args else str(pid)
     i = args.index("-m")
@@ -71,11 +84,18 @@ def snapshot(root: int | None = None) -> dict[str, float]:
     out: dict[str, float] = {}
     for pid in below:
         if pid in stats:
-            name = "bench" if pid == root else _name(pid)
+            if pid == root:
+                name = "bench"
+            elif _is_worker(_args(pid)):
+                ppid = stats[pid][0]
+                name = ("bench" if ppid == root else _name(ppid)) + " worker"
+            else:
+                name = _name(pid)
             out[name] = out.get(name, 0.0) + stats[pid][1]
     return out
 
 
 def diff(before: dict[str, float], after: dict[str, float]) -> dict[str, float]:
-    """CPU seconds spent between two snapshots, by name (processes in both)."""
-    return {k: after[k] - before[k] for k in after if k in before}
+    """CPU seconds spent between two snapshots, by name (what started in between counts
+    from its start)."""
+    return {k: after[k] - before.get(k, 0.0) for k in after}

@@ -142,7 +142,12 @@ class Tracker:
         """
         if self.calibration is not None:
             # the scheduler reads only what RssiLike has of a report
-            self._ended(self.calibration.observe(cast("Sequence[RssiReport]", reports)))
+            self._ended(
+                self.calibration.observe(
+                    cast("Sequence[RssiReport]", reports),
+                    max(len(self.lifecycle.tracks), len(reports)),  # vehicles, about
+                )
+            )
         return self.pipeline.step(reports, now_ms)
 
     def _ended(self, refit: Refit | None) -> None:

@@ -210,3 +210,25 @@ def test_reports_stamped_behind_the_live_clock_are_not_taken_for_silence(
     assert coasting == ["car-1"]
     ahead = ticked.coast(t0 + 11_000 + lag + 40 + 4_000)
     assert len(ahead) == 1 and ahead[0].ts_ms == t0 + 15_000
+
+
+def test_the_shadow_pipeline_follows_a_bounded_share_of_many_vehicles(site: Site) -> None:
+    """40 vehicles at once, the shadow pipeline capped at 8: it follows about 8 of them
+    from the first step, and their reports still put a wrong channel right."""
+    wrong = site.with_channel(
+        site.channel.model_copy(update={"p0_dbm": site.channel.p0_dbm + 3.0, "gamma": 2.4})
+    )
+    tracker = Tracker(wrong, TrackerConfig(calibrate_every=50))
+    sched = tracker.calibration
+    assert sched is not None
+    sched.max_followed = 8
+    followed: set[str] = set()
+    for lap in range(3):
+        d = field_data(site, 10.0, range(40 * lap, 40 * lap + 40), vehicle=lap)
+        for step in d.reports(site, prefix=f"lap{lap}", t0_ms=lap * 100_000):
+            tracker.step(step)
+            followed |= set(sched.shadow.lifecycle.tracks)
+    assert len(tracker.lifecycle.tracks) >= 40
+    # the hash picks a share 8 / 40 of each lap's vehicles (binomial: 8 +- 2.5 a lap)
+    assert 3 * 2 <= len(followed) <= 3 * 16, sorted(followed)
+    assert tracker.calibrated and abs(tracker.channel.gamma - 2.7) < 0.15

@@ -13,6 +13,14 @@ shadow pipeline follows only the vehicles whose ``crc32(id) / 2^32 < 1 / b``, wh
 the stored reports about once per interval. A refit that does not converge restarts the
 schedule. Refits need at least 50 stored reports.
 
+However many vehicles a shard tracks, the shadow pipeline follows about ``max_followed``
+of them (the same hash, below ``max_followed / V`` for ``V`` tracked vehicles), and the
+schedule counts the reports received at that share (``max_followed / V`` of each): a city
+is refitted as often as a site of ``max_followed`` vehicles. The calibrator stores a
+bounded window of reports (``capacity``), so a city's worth of vehicles would only renew
+it faster, at the cost of a second pipeline on every report and of a refit (seconds of a
+core on a city's sensors) every few seconds. A small site is followed whole.
+
 Where a refit runs (``worker``): without a ``Refitter``, in the step that makes it due, as
 above; with one, off the tracking loop: the step submits a copy of the calibrator and the
 first step (or ``collect``) after the fit is ready adopts it
@@ -89,6 +97,7 @@ class CalibrationScheduler:
     """Feeds the calibrator from a shadow pipeline and refits on the schedule (module doc)."""
 
     backoff_max = 16  # a converged refit waits at most 16 times the stored reports
+    max_followed = 200  # vehicles the shadow pipeline follows at most, about (module doc)
 
     def __init__(
         self,
@@ -104,7 +113,7 @@ class CalibrationScheduler:
         self.pending: Pending | None = None
         self.settled_refits = 0  # successive refits that converged
         self.refit_reports = 0  # reports stored at the last refit
-        self.seen_since_refit = 0  # reports received since the last refit
+        self.seen_since_refit = 0.0  # reports received since the last refit (at the share)
         self.since_refit = 0  # shadow estimates stored since the last refit
         self._rank: dict[str, float] = {}
 
@@ -115,16 +124,18 @@ class CalibrationScheduler:
             return 0
         return int(min(4 ** (self.settled_refits - 1), self.backoff_max))
 
-    def _followed(self, reports: Sequence[RssiReport]) -> Sequence[RssiReport]:
-        """The reports of the vehicles the shadow pipeline follows."""
-        b = self.backoff
-        if b <= 1:
+    def _followed(self, reports: Sequence[RssiReport], vehicles: int) -> Sequence[RssiReport]:
+        """The reports of the vehicles the shadow pipeline follows (``vehicles`` tracked)."""
+        share = min(1.0 / max(self.backoff, 1), self.max_followed / max(vehicles, 1))
+        if share >= 1.0:
             return reports
         rank = self._rank
+        if len(rank) > 100_000:  # vehicles come and go: bounded, as the other caches
+            rank.clear()
         for r in reports:
             if r.vehicle not in rank:
                 rank[r.vehicle] = zlib.crc32(r.vehicle.encode()) / 2.0**32
-        return [r for r in reports if rank[r.vehicle] < 1.0 / b]
+        return [r for r in reports if rank[r.vehicle] < share]
 
     def _due(self) -> bool:
         """Whether enough reports came in since the last refit."""
@@ -133,8 +144,9 @@ class CalibrationScheduler:
             return self.since_refit >= max(every, base // 2)
         return self.seen_since_refit >= max(every, b * base)
 
-    def observe(self, reports: Sequence[RssiReport]) -> Refit | None:
-        """Track ``reports`` in the shadow pipeline, store them, and refit when due.
+    def observe(self, reports: Sequence[RssiReport], vehicles: int = 0) -> Refit | None:
+        """Track ``reports`` in the shadow pipeline, store them, and refit when due;
+        ``vehicles``: how many the tracker follows now (module doc).
 
         Returns the refit that ended in this step, if any (module doc).
         """
@@ -142,8 +154,8 @@ class CalibrationScheduler:
         if not reports:
             return None
         done = self.collect()
-        self.seen_since_refit += len(reports)
-        followed = self._followed(reports)
+        self.seen_since_refit += len(reports) * min(1.0, self.max_followed / max(vehicles, 1))
+        followed = self._followed(reports, vehicles)
         estimates = shadow.step(followed) if followed else []
         if estimates:
             row_of = {(r.vehicle, r.ts_ms): i for i, r in enumerate(followed)}
@@ -158,7 +170,7 @@ class CalibrationScheduler:
             or cal.n_reports < MIN_REPORTS
         ):
             return done
-        self.since_refit = self.seen_since_refit = 0
+        self.since_refit, self.seen_since_refit = 0, 0.0
         self.refit_reports = cal.n_reports
         if self.refitter is None:
             t0 = time.perf_counter()
@@ -209,7 +221,7 @@ class CalibrationScheduler:
         meta = state.meta
         self.settled_refits = int(meta["settled_refits"])
         self.refit_reports = int(meta["refit_reports"])
-        self.seen_since_refit = int(meta["seen_since_refit"])
+        self.seen_since_refit = float(meta["seen_since_refit"])
         self.since_refit = int(meta["since_refit"])
         self.calibrator.import_state(state.part("calibrator"))
         self.shadow.import_state(state.part("shadow"))
