@@ -9,7 +9,9 @@ A ``Refitter`` has one worker, started at the first refit: a thread (``"thread"`
 shares the loop's GIL, which its large numpy operations release, so a step waits for it
 in slices) or a process
 (``"process"``, the default: spawned, not forked from a process that runs a bus, and
-niced by ``nice`` so that on a busy machine the tracking loop goes first). A worker that
+niced by ``nice``, 19 by default: on a busy machine the refit takes only the CPU the
+platform leaves idle, so a refit on a city's sensors, seconds of a core, does not take
+its time from the tracking loops; on a saturated machine a refit takes longer instead). A worker that
 dies breaks its pool: the refit it ran fails, the pool is replaced (counted
 ``refit_worker_crashes``, logged) and the next refit starts a new worker. ``close`` stops
 a worker process without waiting for the refit it runs (a thread finishes it).
@@ -42,7 +44,7 @@ log = logging.getLogger("parkwise.tracking")
 
 RefitMode = Literal["inline", "thread", "process"]
 REFIT_MODES: tuple[RefitMode, ...] = ("inline", "thread", "process")
-WORKER_NICE = 5  # the worker's niceness: the tracking loop goes first, a refit still gets on
+WORKER_NICE = 19  # the lowest priority: a refit takes what the platform leaves idle
 
 
 @dataclass(frozen=True)
