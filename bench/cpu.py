@@ -45,7 +45,9 @@ def _args(pid: int) -> list[str] | None:
 
 def _is_worker(args: list[str] | None) -> bool:
     """A ``multiprocessing`` child (``python -c 'from multiprocessing.spawn import ...'``)."""
-    return bool(args) and "-c" in args[:-1] and "multiprocessing" in args[args.index("-c") + 1]
+    if not args or "-c" not in args[:-1]:
+        return False
+    return "multiprocessing" in args[args.index("-c") + 1]
 
 
 def _name(pid: int) -> str:

@@ -11,8 +11,8 @@ in slices) or a process
 (``"process"``, the default: spawned, not forked from a process that runs a bus, and
 niced by ``nice``, 19 by default: on a busy machine the refit takes only the CPU the
 platform leaves idle, so a refit on a city's sensors, seconds of a core, does not take
-its time from the tracking loops; on a saturated machine a refit takes longer instead). A worker that
-dies breaks its pool: the refit it ran fails, the pool is replaced (counted
+its time from the tracking loops; on a saturated machine a refit takes longer instead).
+A worker that dies breaks its pool: the refit it ran fails, the pool is replaced (counted
 ``refit_worker_crashes``, logged) and the next refit starts a new worker. ``close`` stops
 a worker process without waiting for the refit it runs (a thread finishes it).
 """
