@@ -35,12 +35,14 @@ __all__ = [
     "FRAME_VERSION",
     "AcceptedReading",
     "AcceptedRssi",
+    "EstimateHead",
     "MeasFrame",
     "MeasurementFrame",
     "RawStationFrame",
     "ReadingLike",
     "RssiLike",
     "StationFrame",
+    "decode_estimate_head",
     "decode_meas_frame",
     "frame_items",
     "join_frame",
@@ -183,6 +185,24 @@ STATION_FRAME_DECODER = msgspec.json.Decoder(RawStationFrame)
 _MEAS_FRAME_DECODER = msgspec.json.Decoder(MeasFrame)
 _RAW_MEAS_DECODER = msgspec.json.Decoder(_RawMeasFrame)
 _RSSI_DECODER = msgspec.json.Decoder(AcceptedRssi)
+
+
+class EstimateHead(msgspec.Struct, frozen=True):
+    """What a reader of track frames needs to route an estimate (``TrackEstimate``'s
+    vehicle, time and position), decoded in one pass; the other fields are skipped."""
+
+    vehicle: _Str64
+    ts_ms: Annotated[int, msgspec.Meta(ge=0, le=2**53 - 1)]
+    lat: Annotated[float, msgspec.Meta(ge=-90.0, le=90.0)]
+    lon: Annotated[float, msgspec.Meta(ge=-180.0, le=180.0)]
+
+
+_HEAD_DECODER = msgspec.json.Decoder(EstimateHead)
+
+
+def decode_estimate_head(payload: bytes) -> EstimateHead:
+    """The head of one estimate (``msgspec.DecodeError`` if it has none)."""
+    return _HEAD_DECODER.decode(payload)
 
 
 def decode_meas_frame(payload: bytes) -> MeasFrame:

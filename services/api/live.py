@@ -25,12 +25,14 @@ from collections import deque
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 
+import msgspec
 import orjson
 
 from services.api.hub import Hub
 from services.api.metrics import ApiMetrics
 from services.runtime.bus import Bus, LivelinessEvent, Sample, Subscription
-from shared.frames import frame_items
+from shared.contracts import ContractError
+from shared.frames import EstimateHead, decode_estimate_head, frame_items
 from shared.keys import SiteKeys
 
 __all__ = ["LiveState", "VehicleEntry"]
@@ -42,13 +44,24 @@ _KINDS = ("track", "spot", "zone", "panel", "reject")
 
 @dataclass(slots=True)
 class VehicleEntry:
-    """The latest estimate of one vehicle (raw payload and its parsed form) and its trail."""
+    """The latest estimate of one vehicle (as received, parsed when asked for) and its
+    trail."""
 
     payload: bytes
-    data: dict[str, object]
     ts_ms: int
     received_s: float
     trail: deque[tuple[int, float, float]] = field(default_factory=lambda: deque(maxlen=120))
+    _data: dict[str, object] | None = None
+
+    @property
+    def data(self) -> dict[str, object]:
+        """The estimate's parsed form (parsed once, at the first ask)."""
+        if self._data is None:
+            self._data = orjson.loads(self.payload)
+        return self._data
+
+    def update(self, payload: bytes, ts_ms: int, received_s: float) -> None:
+        self.payload, self.ts_ms, self.received_s, self._data = payload, ts_ms, received_s, None
 
 
 class LiveState:
@@ -82,7 +95,7 @@ class LiveState:
     def start(self) -> None:
         k = self.keys
         plan = [
-            ("track", k.track_frames(), self._on_track_frame),
+            ("track", k.track_frames(), None),  # frames: no parse of the whole (below)
             ("spot", k.spots(), self._on_spot),
             ("zone", k.zones(), self._on_zone),
             ("panel", k.panels(), self._on_panel),
@@ -138,12 +151,23 @@ class LiveState:
                 log.exception("refreshing the clients after parking came back failed")
 
     async def _consume(self, kind: str, sub: Subscription[Sample], handler: object) -> None:
+        """Each message to ``handler(key, payload, data)``, its JSON parsed; None: a track
+        frame to ``_on_track_frame``, which takes each estimate on its own."""
         counter, bad = self._in[kind], self._bad[kind]
         fn = handler  # bound method: (key, payload, data) -> None
         async for sample in sub:
             counter.inc()
             self.received += 1
             payload = bytes(sample.payload)
+            if fn is None:
+                try:
+                    self._on_track_frame(payload)
+                except ContractError:
+                    bad.inc()
+                except Exception:  # a bug here must not stop the feed
+                    bad.inc()
+                    log.exception("api failed on a track frame", extra={"key": sample.key})
+                continue
             try:
                 data = orjson.loads(payload)
             except orjson.JSONDecodeError:
@@ -164,20 +188,15 @@ class LiveState:
     def frame(kind: str, payload: bytes) -> str:
         return '{"type":"' + kind + '","data":' + payload.decode() + "}"
 
-    def _on_track_frame(self, key: str, payload: bytes, data: dict[str, object]) -> None:
-        """A tracking shard's frame: each estimate taken on its own (a bad one counted)."""
-        items = frame_items(payload, "estimates")
-        parsed = data["estimates"]
-        if not isinstance(parsed, list) or len(parsed) != len(items):
-            raise ValueError("a track frame's estimates must be a list")
+    def _on_track_frame(self, payload: bytes) -> None:
+        """A tracking shard's frame: each estimate taken on its own, from its head (a bad
+        one counted); ``ContractError`` if the payload is no track frame."""
         bad = self._bad["track"]
         batch: list[tuple[tuple[str, ...], str]] = []
-        for item, est in zip(items, parsed, strict=True):
+        for item in frame_items(payload, "estimates"):
             try:
-                if not isinstance(est, dict):
-                    raise TypeError("an estimate must be an object")
-                vehicle = self._on_track(item, est)
-            except (KeyError, TypeError, ValueError):
+                vehicle = self._on_track(item, decode_estimate_head(item))
+            except msgspec.DecodeError:
                 bad.inc()
                 continue
             if vehicle is not None:
@@ -185,23 +204,18 @@ class LiveState:
         if batch:
             self.hub.publish_batch("tracks", batch)
 
-    def _on_track(self, payload: bytes, data: dict[str, object]) -> str | None:
+    def _on_track(self, payload: bytes, head: EstimateHead) -> str | None:
         """Keep a vehicle's estimate if it is its newest: its vehicle, else None."""
-        vehicle = data["vehicle"]
-        ts = data["ts_ms"]
-        if not isinstance(ts, int) or not isinstance(vehicle, str):
-            raise ValueError("an estimate needs its vehicle and ts_ms")
+        vehicle, ts = head.vehicle, head.ts_ms
         entry = self.vehicles.get(vehicle)
         now = time.monotonic()
         if entry is None:
-            entry = self.vehicles[vehicle] = VehicleEntry(payload, data, ts, now)
+            entry = self.vehicles[vehicle] = VehicleEntry(payload, ts, now)
         elif ts >= entry.ts_ms:
-            entry.payload, entry.data, entry.ts_ms, entry.received_s = payload, data, ts, now
+            entry.update(payload, ts, now)
         else:
             return None  # older than what we have
-        lat, lon = data["lat"], data["lon"]
-        if isinstance(lat, float | int) and isinstance(lon, float | int):
-            entry.trail.append((ts, float(lat), float(lon)))
+        entry.trail.append((ts, head.lat, head.lon))
         return vehicle
 
     def _on_spot(self, key: str, payload: bytes, data: dict[str, object]) -> None:

@@ -94,24 +94,27 @@ def _upsert(
 ) -> int:
     """Insert rows, updating ``update`` columns (or ignoring) on a key conflict; rows written.
 
-    One statement, compiled once (and cached), executed over all the rows: SQLAlchemy
-    sends them in multi-row batches ("insertmanyvalues"), with RETURNING to count the rows
-    written (a row skipped on conflict returns nothing; rowcount is not reliable for
-    multi-row statements across drivers).
+    One Core statement on the table, compiled once (and cached), executed over all the rows
+    on the session's connection: SQLAlchemy sends them in multi-row batches
+    ("insertmanyvalues"), with RETURNING to count the rows written (a row skipped on
+    conflict returns nothing; rowcount is not reliable for multi-row statements across
+    drivers). Not the ORM's bulk insert, which costs two to four times as much a row for
+    the same statement; the session is flushed first, as the ORM would.
     """
     if not rows:
         return 0
     dialect = session.get_bind().dialect.name
     insert = pg_insert if dialect == "postgresql" else sqlite_insert
-    stmt = insert(row_type)
+    table = row_type.__table__
+    stmt = insert(table)
     if update:
         stmt = stmt.on_conflict_do_update(
             index_elements=list(keys), set_={c: stmt.excluded[c] for c in update}
         )
     else:
         stmt = stmt.on_conflict_do_nothing(index_elements=list(keys))
-    key_col = getattr(row_type, keys[0])
-    return len(session.execute(stmt.returning(key_col), rows).all())
+    session.flush()
+    return len(session.connection().execute(stmt.returning(table.c[keys[0]]), rows).all())
 
 
 def load_site(session: Session, site: Site, now_ms: int | None = None) -> None:

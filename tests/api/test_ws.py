@@ -99,7 +99,13 @@ async def test_operator_subscribes_and_gets_typed_frames_and_heartbeats(tmp_path
             assert (vehicle, x) == ("car-9", 3.0)
             # one tick's positions in one frame, a bad estimate left out alone
             batch = [estimate(f"car-{i}", _now(), float(i), 1.0) for i in range(3)]
-            await s.field.publish(TRACKS, frame_of(batch[0], b'{"vehicle": 5}', *batch[1:]))
+            bad = (
+                b'{"vehicle": 5}',
+                b"[1]",
+                b'{"vehicle": "car-x", "ts_ms": 1, "lat": 200.0, "lon": 2.0}',
+                b'{"vehicle": "car-y", "ts_ms": 1, "lon": 2.0}',
+            )
+            await s.field.publish(TRACKS, frame_of(batch[0], *bad, *batch[1:]))
             (tracks,) = [f for f in await frames_until(ws, lambda f: f["type"] == "tracks")]
             assert [t["vehicle"] for t in tracks["data"]] == ["car-0", "car-1", "car-2"]
             await s.field.publish(KEYS.occupancy_report("S01"), occupancy("S01", 2, True, _now()))

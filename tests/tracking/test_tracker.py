@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -223,12 +226,27 @@ def test_the_shadow_pipeline_follows_a_bounded_share_of_many_vehicles(site: Site
     assert sched is not None
     sched.max_followed = 8
     followed: set[str] = set()
+    batches: list[list[int]] = []  # the report times of each batch the shadow stepped on
+    shadow_step = sched.shadow.step
+
+    def recorded(reports: Sequence[RssiReport], now_ms: int | None = None) -> list[Any]:
+        batches.append([r.ts_ms for r in reports])
+        return shadow_step(reports, now_ms)
+
+    sched.shadow.step = recorded  # type: ignore[method-assign]
+    steps = 0
     for lap in range(3):
         d = field_data(site, 10.0, range(40 * lap, 40 * lap + 40), vehicle=lap)
         for step in d.reports(site, prefix=f"lap{lap}", t0_ms=lap * 100_000):
             tracker.step(step)
+            steps += 1
             followed |= set(sched.shadow.lifecycle.tracks)
     assert len(tracker.lifecycle.tracks) >= 40
     # the hash picks a share 8 / 40 of each lap's vehicles (binomial: 8 +- 2.5 a lap)
     assert 3 * 2 <= len(followed) <= 3 * 16, sorted(followed)
+    # ... and steps on them in batches, not on every step's few
+    assert 0 < len(batches) < steps / 4
+    assert all(
+        len(b) >= sched.shadow_batch or b[-1] - b[0] >= sched.shadow_hold_ms for b in batches
+    )
     assert tracker.calibrated and abs(tracker.channel.gamma - 2.7) < 0.15

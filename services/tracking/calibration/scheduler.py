@@ -19,7 +19,11 @@ schedule counts the reports received at that share (``max_followed / V`` of each
 is refitted as often as a site of ``max_followed`` vehicles. The calibrator stores a
 bounded window of reports (``capacity``), so a city's worth of vehicles would only renew
 it faster, at the cost of a second pipeline on every report and of a refit (seconds of a
-core on a city's sensors) every few seconds. A small site is followed whole.
+core on a city's sensors) every few seconds. A small site is followed whole. While it
+follows a share, the shadow pipeline steps in batches of at least ``shadow_batch``
+reports (or of ``shadow_hold_ms`` of report time): its positions are only for the fit,
+which needs no haste, and a tick's few followed reports would cost it a whole batch's
+fixed cost each time.
 
 Where a refit runs (``worker``): without a ``Refitter``, in the step that makes it due, as
 above; with one, off the tracking loop: the step submits a copy of the calibrator and the
@@ -98,6 +102,8 @@ class CalibrationScheduler:
 
     backoff_max = 16  # a converged refit waits at most 16 times the stored reports
     max_followed = 200  # vehicles the shadow pipeline follows at most, about (module doc)
+    shadow_batch = 64  # following a share: the shadow steps on this many reports at least
+    shadow_hold_ms = 2000  # ... or on what it holds once it spans this much report time
 
     def __init__(
         self,
@@ -116,6 +122,7 @@ class CalibrationScheduler:
         self.seen_since_refit = 0.0  # reports received since the last refit (at the share)
         self.since_refit = 0  # shadow estimates stored since the last refit
         self._rank: dict[str, float] = {}
+        self._held: list[RssiReport] = []  # followed reports for the shadow's next batch
 
     @property
     def backoff(self) -> int:
@@ -154,8 +161,18 @@ class CalibrationScheduler:
         if not reports:
             return None
         done = self.collect()
-        self.seen_since_refit += len(reports) * min(1.0, self.max_followed / max(vehicles, 1))
+        capped = min(1.0, self.max_followed / max(vehicles, 1))
+        self.seen_since_refit += len(reports) * capped
         followed = self._followed(reports, vehicles)
+        if capped < 1.0 or self._held:  # a share: in batches (module doc)
+            held = self._held
+            held.extend(followed)
+            if not held or (
+                len(held) < self.shadow_batch
+                and held[-1].ts_ms - held[0].ts_ms < self.shadow_hold_ms
+            ):
+                return done
+            followed, self._held = held, []
         estimates = shadow.step(followed) if followed else []
         if estimates:
             row_of = {(r.vehicle, r.ts_ms): i for i, r in enumerate(followed)}
@@ -199,7 +216,8 @@ class CalibrationScheduler:
         return Refit(None, took_s=took_s)
 
     def export_state(self) -> PartState:
-        """The schedule, the calibrator's fit and the shadow pipeline (not stored readings)."""
+        """The schedule, the calibrator's fit and the shadow pipeline (not stored readings,
+        nor the reports held for the shadow's next batch)."""
         return PartState(
             meta={
                 "settled_refits": self.settled_refits,
@@ -218,6 +236,7 @@ class CalibrationScheduler:
         if self.pending is not None:
             self.pending.future.cancel()
             self.pending = None
+        self._held = []
         meta = state.meta
         self.settled_refits = int(meta["settled_refits"])
         self.refit_reports = int(meta["refit_reports"])
