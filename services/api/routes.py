@@ -490,6 +490,20 @@ def _ngsi_error(status: int, kind: str, detail: str) -> Response:
     return Response(orjson.dumps(body), status_code=status, media_type="application/json")
 
 
+def _unsupported(request: Request, known: frozenset[str]) -> Response | None:
+    """The NGSI-LD error for a query parameter this API does not implement (the query
+    language, geo-queries, projections...): refused with its name, never ignored."""
+    extra = sorted(set(request.query_params) - known)
+    if not extra:
+        return None
+    names = ", ".join(extra)
+    return _ngsi_error(400, "BadRequestData", f"unsupported parameter(s): {names}")
+
+
+_ENTITIES_PARAMS = frozenset({"type", "id", "options", "format", "limit", "offset", "count"})
+_ENTITY_PARAMS = frozenset({"options", "format"})
+
+
 def _representation(request: Request, options: str | None, format: str | None) -> Any:
     """The NGSI-LD representation asked for, or the error response refusing the request."""
     from services.api import standards as sd
@@ -529,7 +543,10 @@ async def _ngsi_views(
             "description": "A list of entities",
             "content": {"application/ld+json": {}, "application/json": {}},
         },
-        400: {"description": "Bad request (NGSI-LD error)"},
+        400: {
+            "description": "Bad request (NGSI-LD error), for example a parameter this API"
+            " does not implement (q, georel, attrs, ...), or limit=0 without count=true"
+        },
         406: {"description": "Not acceptable (NGSI-LD error)"},
     },
 )
@@ -544,11 +561,21 @@ async def ngsi_entities(
     id: Annotated[str | None, Query(description="Comma-separated entity ids")] = None,
     options: Annotated[str | None, Query(examples=["keyValues"])] = None,
     format: NgsiFormat = None,
-    limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
+    limit: Annotated[
+        int, Query(ge=0, le=10_000, description="0 with count=true: only the count")
+    ] = 1000,
     offset: Annotated[int, Query(ge=0)] = 0,
+    count: Annotated[
+        bool, Query(description="The number of matching entities in NGSILD-Results-Count")
+    ] = False,
 ) -> Response:
     from services.api import standards as sd
 
+    refused = _unsupported(request, _ENTITIES_PARAMS)
+    if refused is not None:
+        return refused
+    if limit == 0 and not count:
+        return _ngsi_error(400, "BadRequestData", "limit=0 asks for the count: add count=true")
     rep = _representation(request, options, format)
     if isinstance(rep, Response):
         return rep
@@ -579,6 +606,7 @@ async def ngsi_entities(
     summary="One NGSI-LD entity by id (urn:ngsi-ld:<Type>:<site>[:<item>])",
     responses={
         200: {"content": {"application/ld+json": {}, "application/json": {}}},
+        400: {"description": "A parameter this API does not implement (NGSI-LD error)"},
         404: {"description": "No such entity (NGSI-LD error)"},
     },
 )
@@ -593,6 +621,9 @@ async def ngsi_entity(
 ) -> Response:
     from services.api import standards as sd
 
+    refused = _unsupported(request, _ENTITY_PARAMS)
+    if refused is not None:
+        return refused
     rep = _representation(request, options, format)
     if isinstance(rep, Response):
         return rep
@@ -612,6 +643,28 @@ async def ngsi_entity(
         if e["id"] == entity_id:
             return Response(orjson.dumps(e), media_type=rep.media_type, headers=rep.headers())
     return _ngsi_error(404, "ResourceNotFound", f"no entity {entity_id!r}")
+
+
+@standards_router.get(
+    "/ngsi-ld/v1/types",
+    summary="The NGSI-LD entity types served (an EntityTypeList)",
+    responses={
+        200: {"content": {"application/ld+json": {}, "application/json": {}}},
+        400: {"description": "A parameter this API does not implement (NGSI-LD error)"},
+        406: {"description": "Not acceptable (NGSI-LD error)"},
+    },
+)
+async def ngsi_types(request: Request, state: StateDep, _: CurrentOperator) -> Response:
+    from services.api import standards as sd
+
+    refused = _unsupported(request, frozenset())
+    if refused is not None:
+        return refused
+    rep = _representation(request, None, None)
+    if isinstance(rep, Response):
+        return rep
+    body = sd.entity_type_list(state.site.id, NGSI_TYPES, rep)
+    return Response(orjson.dumps(body), media_type=rep.media_type, headers=rep.headers())
 
 
 @standards_router.get(

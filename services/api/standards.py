@@ -68,6 +68,7 @@ __all__ = [
     "ZoneView",
     "context",
     "datex_parking_status",
+    "entity_type_list",
     "group_entity_id",
     "iso_utc",
     "link_header",
@@ -395,6 +396,18 @@ def _finish(entity: Entity, rep: Representation) -> Entity:
 
 
 # ---------------------------------------------------------------------------- NGSI-LD
+
+
+def entity_type_list(site: str, types: Sequence[str], rep: Representation) -> Entity:
+    """The ``EntityTypeList`` of ``GET /ngsi-ld/v1/types``: the types this site serves."""
+    return _finish(
+        {
+            "id": f"urn:ngsi-ld:EntityTypeList:{site}",
+            "type": "EntityTypeList",
+            "typeList": sorted(types),
+        },
+        rep,
+    )
 
 
 def parking_spot(site: str, spot: SpotView, rep: Representation = NORMALIZED_LD) -> Entity:

@@ -76,3 +76,39 @@ async def test_datex_parking_status_validates_against_the_xsd(tmp_path: Path) ->
             for part in text.split("<parkingNumberOfVacantSpaces>")[1:]
         )
         assert vacant == 3
+
+
+async def test_ngsi_ld_count_types_and_unsupported_parameters(tmp_path: Path) -> None:
+    """What an NGSI-LD client asks first: a count with ``limit=0``, the types; and a
+    parameter the API does not implement is refused with its name, never ignored."""
+    async with stack(tmp_path) as s:
+        c, op = s.client, s.operator
+        count = await c.get(
+            "/ngsi-ld/v1/entities",
+            params={"type": "ParkingSpot", "limit": 0, "count": "true"},
+            headers=op,
+        )
+        assert count.status_code == 200, count.text
+        assert count.json() == [] and count.headers["NGSILD-Results-Count"] == "20"
+        # limit=0 asks only for the count: without count=true it is a bad request
+        no_count = await c.get("/ngsi-ld/v1/entities", params={"limit": 0}, headers=op)
+        assert no_count.status_code == 400
+        assert no_count.json()["type"].endswith("BadRequestData")
+        for name, value in (
+            ("q", 'status=="free"'),
+            ("georel", "near;maxDistance==100"),
+            ("attrs", "status"),
+            ("colour", "red"),
+        ):
+            r = await c.get(
+                "/ngsi-ld/v1/entities", params={"type": "ParkingSpot", name: value}, headers=op
+            )
+            assert r.status_code == 400, (name, r.text)
+            body = r.json()
+            assert body["type"].endswith("BadRequestData") and name in body["detail"], body
+        types = await c.get("/ngsi-ld/v1/types", headers=op)
+        assert types.status_code == 200, types.text
+        listed = types.json()
+        assert listed["type"] == "EntityTypeList"
+        assert sorted(listed["typeList"]) == ["OffStreetParking", "ParkingGroup", "ParkingSpot"]
+        assert (await c.get("/ngsi-ld/v1/types")).status_code == 401  # operators only
