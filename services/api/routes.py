@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import time
 from collections.abc import Callable
 from typing import Annotated, Any, Literal
@@ -42,6 +43,7 @@ from services.api.models import (
     VehicleOut,
     ZoneOut,
 )
+from services.api.ngsi_query import QueryError, compile_query
 from services.api.state import ApiState
 from services.runtime.clock import wall_ms
 from shared.contracts import SpotStatus, ZoneState, confidence_radius_m
@@ -500,8 +502,19 @@ def _unsupported(request: Request, known: frozenset[str]) -> Response | None:
     return _ngsi_error(400, "BadRequestData", f"unsupported parameter(s): {names}")
 
 
-_ENTITIES_PARAMS = frozenset({"type", "id", "options", "format", "limit", "offset", "count"})
+_ENTITIES_PARAMS = frozenset({"type", "id", "q", "options", "format", "limit", "offset", "count"})
 _ENTITY_PARAMS = frozenset({"options", "format"})
+# the documented shape of q (services.api.ngsi_query reads more: parentheses)
+_Q_PATH = r"[A-Za-z_@][\w@:-]*(?:\.[A-Za-z_@][\w@:-]*)*"
+_Q_VALUE = r'(?:"[^"\\]*"|[A-Za-z0-9_:@-]+(?:\.[0-9]+)?)'
+_Q_TERM = (
+    rf"{_Q_PATH}(?:\s*(?:==|!=)\s*(?:{_Q_VALUE}\.\.{_Q_VALUE}|{_Q_VALUE}(?:,{_Q_VALUE})*)"
+    rf"|\s*(?:<=|>=|<|>)\s*{_Q_VALUE})?"
+)
+_Q_TERMS = rf"{_Q_TERM}(?:\s*[;|]\s*{_Q_TERM})*"
+_Q_GROUP = rf"(?:\(\s*{_Q_TERMS}\s*\)|{_Q_TERM})"
+Q_PATTERN = rf"^\s*{_Q_GROUP}(?:\s*[;|]\s*{_Q_GROUP})*\s*$"  # one level of parentheses
+_Q_RE = re.compile(Q_PATTERN)
 
 
 def _representation(request: Request, options: str | None, format: str | None) -> Any:
@@ -545,7 +558,8 @@ async def _ngsi_views(
         },
         400: {
             "description": "Bad request (NGSI-LD error), for example a parameter this API"
-            " does not implement (q, georel, attrs, ...), or limit=0 without count=true"
+            " does not implement (georel, attrs, ...), a q it cannot read, or limit=0"
+            " without count=true"
         },
         406: {"description": "Not acceptable (NGSI-LD error)"},
     },
@@ -559,6 +573,16 @@ async def ngsi_entities(
         str | None, Query(description="Comma-separated entity types", examples=["ParkingSpot"])
     ] = None,
     id: Annotated[str | None, Query(description="Comma-separated entity ids")] = None,
+    q: Annotated[
+        str | None,
+        Query(
+            max_length=2000,
+            json_schema_extra={"pattern": Q_PATTERN},  # checked in the handler: a 400
+            description="The NGSI-LD query language: comparisons of attributes (==, !=, <,"
+            " <=, >, >=, lists and ranges) with ; (and), | (or) and parentheses",
+            examples=['status=="free"'],
+        ),
+    ] = None,
     options: Annotated[str | None, Query(examples=["keyValues"])] = None,
     format: NgsiFormat = None,
     limit: Annotated[
@@ -579,6 +603,14 @@ async def ngsi_entities(
     rep = _representation(request, options, format)
     if isinstance(rep, Response):
         return rep
+    if q is not None and _Q_RE.fullmatch(q) is None:
+        return _ngsi_error(
+            400, "BadRequestData", f"q: not a query this API reads (its pattern): {q[:100]!r}"
+        )
+    try:
+        match = None if q is None else compile_query(q)
+    except QueryError as exc:
+        return _ngsi_error(400, "BadRequestData", str(exc))
     types = set(NGSI_TYPES) if type is None else {t.strip() for t in type.split(",")}
     unknown = types - set(NGSI_TYPES)
     if unknown:
@@ -586,16 +618,25 @@ async def ngsi_entities(
         types -= unknown
     ids = None if id is None else {i.strip() for i in id.split(",") if i.strip()}
     site, zones, spot_views = await _ngsi_views(state, parking, types)
-    out: list[dict[str, Any]] = []
-    if "OffStreetParking" in types:
-        status = (await parking.site()).status  # parking's rule, with its hysteresis
-        out.append(sd.offstreet_parking(site, zones, rep, status=status))
-    if "ParkingGroup" in types:
-        out.extend(sd.parking_group(site.site, z, rep) for z in zones)
-    if "ParkingSpot" in types:
-        out.extend(sd.parking_spot(site.site, v, rep) for v in spot_views)
+    status = (await parking.site()).status if "OffStreetParking" in types else None
+
+    def render(r: Any) -> list[dict[str, Any]]:
+        out: list[dict[str, Any]] = []
+        if "OffStreetParking" in types:  # the status is parking's rule, with its hysteresis
+            out.append(sd.offstreet_parking(site, zones, r, status=status))
+        if "ParkingGroup" in types:
+            out.extend(sd.parking_group(site.site, z, r) for z in zones)
+        if "ParkingSpot" in types:
+            out.extend(sd.parking_spot(site.site, v, r) for v in spot_views)
+        return out
+
+    out = render(rep)
     if ids is not None:
         out = [e for e in out if e["id"] in ids]
+    if match is not None:  # q reads the attributes' values: the keyValues form
+        kv = sd.Representation(key_values=True, ld_json=False)
+        chosen = {e["id"] for e in render(kv) if match(e)}
+        out = [e for e in out if e["id"] in chosen]
     page = out[offset : offset + limit]
     headers = {**rep.headers(), "NGSILD-Results-Count": str(len(out))}
     return Response(orjson.dumps(page), media_type=rep.media_type, headers=headers)

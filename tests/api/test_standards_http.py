@@ -79,8 +79,8 @@ async def test_datex_parking_status_validates_against_the_xsd(tmp_path: Path) ->
 
 
 async def test_ngsi_ld_count_types_and_unsupported_parameters(tmp_path: Path) -> None:
-    """What an NGSI-LD client asks first: a count with ``limit=0``, the types; and a
-    parameter the API does not implement is refused with its name, never ignored."""
+    """What an NGSI-LD client asks first: a count with ``limit=0``, the types, a query by
+    ``q``; a parameter the API does not implement is refused with its name, never ignored."""
     async with stack(tmp_path) as s:
         c, op = s.client, s.operator
         count = await c.get(
@@ -95,7 +95,6 @@ async def test_ngsi_ld_count_types_and_unsupported_parameters(tmp_path: Path) ->
         assert no_count.status_code == 400
         assert no_count.json()["type"].endswith("BadRequestData")
         for name, value in (
-            ("q", 'status=="free"'),
             ("georel", "near;maxDistance==100"),
             ("attrs", "status"),
             ("colour", "red"),
@@ -106,6 +105,27 @@ async def test_ngsi_ld_count_types_and_unsupported_parameters(tmp_path: Path) ->
             assert r.status_code == 400, (name, r.text)
             body = r.json()
             assert body["type"].endswith("BadRequestData") and name in body["detail"], body
+        # q: the free spots are the ones with status "free", and a q it cannot read is refused
+        await _occupy_all_but(s, {"S03", "S07"})
+        free = await c.get(
+            "/ngsi-ld/v1/entities",
+            params={"type": "ParkingSpot", "q": 'status=="free"', "count": "true"},
+            headers=op,
+        )
+        assert free.status_code == 200, free.text
+        assert sorted(e["id"].rsplit(":", 1)[1] for e in free.json()) == ["A03", "A07"]
+        assert free.headers["NGSILD-Results-Count"] == "2"
+        either = await c.get(
+            "/ngsi-ld/v1/entities",
+            params={"q": 'status=="free"|availableSpotNumber>=2', "options": "keyValues"},
+            headers=op,
+        )
+        got = {(e["type"], e["id"].rsplit(":", 1)[1]) for e in either.json()}
+        assert ("ParkingSpot", "A03") in got and ("OffStreetParking", SITE.id) in got
+        assert all(t != "ParkingSpot" or i in ("A03", "A07") for t, i in got)
+        for unread in ('status~="f.*"', "((status))", 'status<"a","b"'):
+            bad_q = await c.get("/ngsi-ld/v1/entities", params={"q": unread}, headers=op)
+            assert bad_q.status_code == 400 and "q:" in bad_q.json()["detail"], unread
         types = await c.get("/ngsi-ld/v1/types", headers=op)
         assert types.status_code == 200, types.text
         listed = types.json()
