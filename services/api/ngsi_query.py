@@ -144,23 +144,23 @@ class _Parser:
             raise QueryError(f"q: unexpected {tok.text!r} at {tok.at}")
         return pred
 
-    def any_of(self) -> Predicate:  # a | b | ...
-        terms = [self.all_of()]
-        while (tok := self.peek()) is not None and tok.kind == "logic" and tok.text == "|":
+    def _joined(
+        self, sep: str, part: Callable[[], Predicate], combine: Callable[[Any], bool]
+    ) -> Predicate:
+        """``part`` (``sep`` ``part``)*, the parts' predicates combined by ``combine``."""
+        terms = [part()]
+        while (tok := self.peek()) is not None and tok.kind == "logic" and tok.text == sep:
             self.take()
-            terms.append(self.all_of())
+            terms.append(part())
         if len(terms) == 1:
             return terms[0]
-        return lambda e: any(t(e) for t in terms)
+        return lambda e: combine(t(e) for t in terms)
 
-    def all_of(self) -> Predicate:  # a ; b ; ...
-        terms = [self.term()]
-        while (tok := self.peek()) is not None and tok.kind == "logic" and tok.text == ";":
-            self.take()
-            terms.append(self.term())
-        if len(terms) == 1:
-            return terms[0]
-        return lambda e: all(t(e) for t in terms)
+    def any_of(self) -> Predicate:  # a | b | ...
+        return self._joined("|", self.all_of, any)
+
+    def all_of(self) -> Predicate:  # a ; b ; ... (binds tighter)
+        return self._joined(";", self.term, all)
 
     def term(self) -> Predicate:
         tok = self.take()

@@ -618,25 +618,22 @@ async def ngsi_entities(
         types -= unknown
     ids = None if id is None else {i.strip() for i in id.split(",") if i.strip()}
     site, zones, spot_views = await _ngsi_views(state, parking, types)
+    # the site's status is parking's rule, with its hysteresis
     status = (await parking.site()).status if "OffStreetParking" in types else None
 
     def render(r: Any) -> list[dict[str, Any]]:
-        out: list[dict[str, Any]] = []
-        if "OffStreetParking" in types:  # the status is parking's rule, with its hysteresis
-            out.append(sd.offstreet_parking(site, zones, r, status=status))
-        if "ParkingGroup" in types:
-            out.extend(sd.parking_group(site.site, z, r) for z in zones)
-        if "ParkingSpot" in types:
-            out.extend(sd.parking_spot(site.site, v, r) for v in spot_views)
-        return out
+        return sd.ngsi_ld_entities(site, spot_views, zones, r, status=status, types=types)
 
     out = render(rep)
     if ids is not None:
         out = [e for e in out if e["id"] in ids]
     if match is not None:  # q reads the attributes' values: the keyValues form
-        kv = sd.Representation(key_values=True, ld_json=False)
-        chosen = {e["id"] for e in render(kv) if match(e)}
-        out = [e for e in out if e["id"] in chosen]
+        if rep.key_values:
+            out = [e for e in out if match(e)]
+        else:
+            kv = sd.Representation(key_values=True, ld_json=False)
+            chosen = {e["id"] for e in render(kv) if match(e)}
+            out = [e for e in out if e["id"] in chosen]
     page = out[offset : offset + limit]
     headers = {**rep.headers(), "NGSILD-Results-Count": str(len(out))}
     return Response(orjson.dumps(page), media_type=rep.media_type, headers=headers)
@@ -673,13 +670,9 @@ async def ngsi_entity(
     if kind not in NGSI_TYPES:
         return _ngsi_error(404, "ResourceNotFound", f"no entity {entity_id!r}")
     site, zones, spot_views = await _ngsi_views(state, parking, {kind})
-    if kind == "OffStreetParking":
-        status = (await parking.site()).status  # parking's rule, with its hysteresis
-        found = [sd.offstreet_parking(site, zones, rep, status=status)]
-    elif kind == "ParkingGroup":
-        found = [sd.parking_group(site.site, z, rep) for z in zones]
-    else:
-        found = [sd.parking_spot(site.site, v, rep) for v in spot_views]
+    # the site's status is parking's rule, with its hysteresis
+    status = (await parking.site()).status if kind == "OffStreetParking" else None
+    found = sd.ngsi_ld_entities(site, spot_views, zones, rep, status=status, types={kind})
     for e in found:
         if e["id"] == entity_id:
             return Response(orjson.dumps(e), media_type=rep.media_type, headers=rep.headers())

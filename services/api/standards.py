@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import time
 import xml.etree.ElementTree as ET
-from collections.abc import Iterable, Sequence
+from collections.abc import Collection, Iterable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -560,12 +560,17 @@ def ngsi_ld_entities(
     rep: Representation = NORMALIZED_LD,
     *,
     status: ZoneStatusName | None = None,
+    types: Collection[str] | None = None,
 ) -> list[Entity]:
-    """Every entity of the site: its OffStreetParking (with the site's ``status``), then
-    its groups, then its spots."""
-    out = [offstreet_parking(site, zones, rep, status=status)]
-    out.extend(parking_group(site.site, z, rep) for z in zones)
-    out.extend(parking_spot(site.site, s, rep) for s in spots)
+    """The entities of the site of ``types`` (all by default): its OffStreetParking (with
+    the site's ``status``), then its groups, then its spots."""
+    out: list[Entity] = []
+    if types is None or "OffStreetParking" in types:
+        out.append(offstreet_parking(site, zones, rep, status=status))
+    if types is None or "ParkingGroup" in types:
+        out.extend(parking_group(site.site, z, rep) for z in zones)
+    if types is None or "ParkingSpot" in types:
+        out.extend(parking_spot(site.site, s, rep) for s in spots)
     return out
 
 
