@@ -50,10 +50,10 @@ def _is_worker(args: list[str] | None) -> bool:
     return "multiprocessing" in args[args.index("-c") + 1]
 
 
-def _name(pid: int) -> str:
+def _name(pid: int, args: list[str] | None) -> str:
     """``tracking-1`` for ``python -m services.cli tracking ... --shard 1``, ``api_load sink``
-    for ``python -m bench.api_load sink ...``; else the program's name."""
-    args = _args(pid)
+    for ``python -m bench.api_load sink ...``; else the program's name (``args``: its
+    command line)."""
     if args is None:
         return str(pid)
     if "-m" not in args or args.index("-m") + 1 >= len(args):
@@ -86,13 +86,14 @@ def snapshot(root: int | None = None) -> dict[str, float]:
     out: dict[str, float] = {}
     for pid in below:
         if pid in stats:
+            args = None if pid == root else _args(pid)
             if pid == root:
                 name = "bench"
-            elif _is_worker(_args(pid)):
+            elif _is_worker(args):
                 ppid = stats[pid][0]
-                name = ("bench" if ppid == root else _name(ppid)) + " worker"
+                name = ("bench" if ppid == root else _name(ppid, _args(ppid))) + " worker"
             else:
-                name = _name(pid)
+                name = _name(pid, args)
             out[name] = out.get(name, 0.0) + stats[pid][1]
     return out
 

@@ -131,9 +131,10 @@ class CalibrationScheduler:
             return 0
         return int(min(4 ** (self.settled_refits - 1), self.backoff_max))
 
-    def _followed(self, reports: Sequence[RssiReport], vehicles: int) -> Sequence[RssiReport]:
-        """The reports of the vehicles the shadow pipeline follows (``vehicles`` tracked)."""
-        share = min(1.0 / max(self.backoff, 1), self.max_followed / max(vehicles, 1))
+    def _followed(self, reports: Sequence[RssiReport], capped: float) -> Sequence[RssiReport]:
+        """The reports of the vehicles the shadow pipeline follows (``capped``: the share
+        ``max_followed`` leaves, module doc)."""
+        share = min(1.0 / max(self.backoff, 1), capped)
         if share >= 1.0:
             return reports
         rank = self._rank
@@ -163,7 +164,7 @@ class CalibrationScheduler:
         done = self.collect()
         capped = min(1.0, self.max_followed / max(vehicles, 1))
         self.seen_since_refit += len(reports) * capped
-        followed = self._followed(reports, vehicles)
+        followed = self._followed(reports, capped)
         if capped < 1.0 or self._held:  # a share: in batches (module doc)
             held = self._held
             held.extend(followed)
