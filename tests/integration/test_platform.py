@@ -97,6 +97,18 @@ def platform(tmp_path: Path) -> Iterator[str]:
             assert p.returncode == 0, (name, (tmp_path / f"{name}.log").read_text()[-8000:])
 
 
+async def _both_shards_alive(bus: ZenohBus) -> None:
+    """Until both tracking shards' health tokens are up (20 s at most)."""
+    alive = bus.watch_liveliness(KEYS.alive_watch("tracking"))
+    shards: set[str] = set()
+    async with asyncio.timeout(20):
+        while len(shards) < 2:
+            ev = await alive.recv()
+            if ev.alive:
+                shards.add(ev.key.rsplit("/", 1)[1])
+    alive.close()
+
+
 def test_reports_in_tracks_out_bad_input_refused(platform: str) -> None:
     drives = field_data(SITE, 10.0, range(300, 306))
 
@@ -105,13 +117,7 @@ def test_reports_in_tracks_out_bad_input_refused(platform: str) -> None:
         try:
             tracks = bus.subscribe(KEYS.tracks(), queue_size=10_000)
             rejects = bus.subscribe(KEYS.rejects(), queue_size=10_000)
-            alive = bus.watch_liveliness(KEYS.alive_watch("tracking"))
-            shards = set()
-            async with asyncio.timeout(20):
-                while len(shards) < 2:
-                    ev = await alive.recv()
-                    if ev.alive:
-                        shards.add(ev.key.rsplit("/", 1)[1])
+            await _both_shards_alive(bus)
             probe = KEYS.rssi_report("obu-probe")
             assert await bus.wait_for_subscribers(probe, timeout_s=20)
             # 20 reports a vehicle, one a second, sent at once: stamped in the recent past,
@@ -189,13 +195,7 @@ def test_station_frames_in_each_bad_report_refused_alone_positions_out(platform:
         try:
             tracks = bus.subscribe(KEYS.tracks(), queue_size=10_000)
             rejects = bus.subscribe(KEYS.rejects(), queue_size=10_000)
-            alive = bus.watch_liveliness(KEYS.alive_watch("tracking"))
-            shards = set()
-            async with asyncio.timeout(20):
-                while len(shards) < 2:
-                    ev = await alive.recv()
-                    if ev.alive:
-                        shards.add(ev.key.rsplit("/", 1)[1])
+            await _both_shards_alive(bus)
             key = KEYS.rssi_frame("hub-1")
             assert await bus.wait_for_subscribers(key, timeout_s=20)
             t0 = time.time_ns() // 1_000_000 - 25_000
