@@ -13,10 +13,12 @@
    one too), so that a token means a service that answers;
 6. ``service.run()`` until it returns or a stop signal (SIGINT, SIGTERM) comes; meanwhile
    ``service.stats()`` is logged every ``settings.stats_interval_s``;
-7. a graceful stop: ``run()`` is cancelled (its ``finally`` blocks clean up), the final
-   stats are logged, the token is withdrawn and the bus closed. Exit status 0, or 1 when
-   the service failed. A stop that takes longer than ``STOP_DUMP_S`` writes the stack of
-   every thread to stderr (``faulthandler``), so a hung stop shows where it hangs.
+7. a graceful stop: ``run()`` is cancelled (its ``finally`` blocks clean up; cancelled
+   again every ``CANCEL_AGAIN_S`` while it runs on, as a swallowed cancellation leaves
+   it), the final stats are logged, the token is withdrawn and the bus closed. Exit
+   status 0, or 1 when the service failed. A stop that takes longer than ``STOP_DUMP_S``
+   writes the stack of every thread to stderr (``faulthandler``), so a hung stop shows
+   where it hangs.
 
 A service is anything with ``async start()``, ``async run()`` and ``stats()`` (the
 ``Service`` protocol); its constructor only stores what it is given: start-up work belongs
@@ -52,6 +54,7 @@ from shared.site import Site, SiteError, load_site
 __all__ = ["STOP_DUMP_S", "Service", "open_bus", "run_service", "serve"]
 
 STOP_DUMP_S = 3.0  # a stop still under way after this long dumps every thread's stack
+CANCEL_AGAIN_S = 0.25  # a task still running this long after its cancellation is cancelled again
 
 
 class Service(Protocol):
@@ -107,6 +110,15 @@ async def open_bus(
     return None
 
 
+async def cancel_until_done(task: asyncio.Task[Any], again_s: float = CANCEL_AGAIN_S) -> None:
+    """Cancel ``task`` and wait for its end, cancelling it again every ``again_s`` while it
+    runs on: a cancellation can be swallowed (Python 3.11's ``asyncio.wait_for`` returns the
+    result instead when the future it waits for completes just as the cancellation comes)."""
+    while not task.done():
+        task.cancel()
+        await asyncio.wait({task}, timeout=again_s)
+
+
 def serve(
     service: str, main: Callable[[Bus], Coroutine[Any, Any, None]], settings: BusSettings
 ) -> int:
@@ -136,10 +148,8 @@ def serve(
             waiter = asyncio.create_task(stop.wait())
             done, _ = await asyncio.wait({task, waiter}, return_when=asyncio.FIRST_COMPLETED)
             for t in (task, waiter):
-                t.cancel()
-                with contextlib.suppress(asyncio.CancelledError):
-                    await t
-            if task in done and task.exception() is not None:
+                await cancel_until_done(t)
+            if task in done and not task.cancelled() and task.exception() is not None:
                 raise task.exception()  # type: ignore[misc]
         finally:
             await bus.close()

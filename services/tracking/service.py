@@ -58,6 +58,7 @@ from services.runtime.bus import (
 )
 from services.runtime.clock import wall_ms
 from services.tracking.calibration.worker import make_refitter
+from services.tracking.localization.road_constraint import warm_up
 from services.tracking.ownership import Candidate, Claim
 from services.tracking.settings import TrackingSettings
 from services.tracking.snapshot import (
@@ -470,7 +471,13 @@ class TrackingService:
                 self._trim(sh, now)
 
     async def start(self) -> None:
-        """Nothing to restore before serving (the service runner's start step)."""
+        """Load the locators' compiled kernels before serving (the service runner's start
+        step; the first start after an install compiles them, which takes seconds): the
+        first tick of a shard then costs what any other does."""
+        began = asyncio.get_running_loop().time()
+        await asyncio.to_thread(warm_up)
+        took_ms = round((asyncio.get_running_loop().time() - began) * 1000)
+        log.info("kernels ready", extra={"took_ms": took_ms})
 
     async def run(self) -> None:
         """Serve until cancelled."""

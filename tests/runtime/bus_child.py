@@ -15,6 +15,8 @@ Roles:
   still exit).
 - ``serve``: a service run by ``services.runtime.serve`` (which waits for the router if it
   is not up yet), holding a token on ``--key`` until SIGTERM; its exit status is serve's.
+- ``serve-swallow``: a service that swallows the first cancellation at its stop and serves
+  on (the stop must cancel it again);
 - ``serve-stuck``: a service whose clean-up blocks for 1.5 s at its stop (the stack dump
   of a hung stop comes after 0.5 s).
 
@@ -157,12 +159,45 @@ def serve_stuck(args: argparse.Namespace) -> int:
     return service.serve("child", main, settings)
 
 
+def serve_swallow(args: argparse.Namespace) -> int:
+    """The ``serve-swallow`` role: a service that swallows the first cancellation of its
+    stop, as Python 3.11's ``asyncio.wait_for`` does when the future it waits for completes
+    just as the cancellation comes, and serves on."""
+    from services.runtime.logs import configure_logging
+    from services.runtime.service import serve
+
+    async def main(bus: Bus) -> None:
+        say("READY")
+        swallowed = False
+        while True:
+            try:
+                await asyncio.sleep(0.05)
+            except asyncio.CancelledError:
+                if swallowed:
+                    raise
+                swallowed = True
+                say("SWALLOWED")
+
+    configure_logging("child")
+    settings = BusSettings(mode="client", connect=[args.connect], open_timeout_s=1)
+    return serve("child", main, settings)
+
+
 def main() -> int:
     """Parse the arguments and run the role."""
     parser = argparse.ArgumentParser()
     parser.add_argument(
         "role",
-        choices=["publish", "queryable", "token", "ticker", "leak", "serve", "serve-stuck"],
+        choices=[
+            "publish",
+            "queryable",
+            "token",
+            "ticker",
+            "leak",
+            "serve",
+            "serve-stuck",
+            "serve-swallow",
+        ],
     )
     parser.add_argument("--connect", required=True)
     parser.add_argument("--key", required=True)
@@ -173,6 +208,8 @@ def main() -> int:
         return serve_token(args)
     if args.role == "serve-stuck":
         return serve_stuck(args)
+    if args.role == "serve-swallow":
+        return serve_swallow(args)
     return asyncio.run(run(args))
 
 

@@ -376,6 +376,17 @@ def test_a_stop_that_hangs_writes_every_threads_stack(
     assert err.index("in stuck_in_cleanup") < err.index('"msg": "stopped"'), err
 
 
+def test_a_service_that_swallows_a_cancellation_still_stops(
+    router: Router, spawn: Callable[..., Child]
+) -> None:
+    service = spawn(*child_args("serve-swallow", router, "itest/k"))
+    service.expect("READY")
+    service.proc.send_signal(signal.SIGTERM)
+    service.expect("SWALLOWED")
+    assert service.proc.wait(WAIT_S) == 0, service.stderr()
+    assert '"msg": "stopped"' in service.stderr()
+
+
 def test_a_process_that_leaves_its_bus_open_still_exits(
     router: Router, spawn: Callable[..., Child]
 ) -> None:

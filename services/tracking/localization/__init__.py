@@ -1,7 +1,8 @@
 """Localization: RSSI ranging, position fixes and the road-constrained fix, and the locators
 that compose them (the road network itself is ``shared.roads``).
 
-Pure numpy/scipy. A batch of N reports is ``rssi (N, n_sensors)`` in dBm with NaN where a
+NumPy and SciPy, with the inner loops of the maximum-likelihood fixes compiled
+(``kernels``, numba). A batch of N reports is ``rssi (N, n_sensors)`` in dBm with NaN where a
 sensor was not heard; anchors are ``(n_sensors, 2)`` in the site's local metric frame.
 
 - ``ranging``: log-distance path loss and its inverse;
@@ -10,7 +11,9 @@ sensor was not heard; anchors are ``(n_sensors, 2)`` in the site's local metric 
   study's range-domain multilateration, and road-constrained maximum likelihood;
 - ``base``: the ``Locator`` protocol, ``FixBatch`` and ``ChannelParams``;
 - ``locators``: ML, WAPM (both weightings), range multilateration, strongest-k;
-- ``road_constraint``: road projection and road-constrained ML composed with a locator.
+- ``road_constraint``: road projection and road-constrained ML composed with a locator;
+- ``road_index``: the roads near each fix, from a grid of cells over the segments;
+- ``kernels``: the compiled loops (one report at a time, no NumPy call per operation).
 
 Channel calibration is ``services.tracking.calibration``.
 """

@@ -15,6 +15,7 @@ error went from 2.81 to 2.59 m and the RMS from 6.3 to 4.4 m.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 import numpy.typing as npt
@@ -25,12 +26,14 @@ from services.tracking.localization.base import (
     Locator,
     Rssi,
 )
-from services.tracking.localization.multilateration import road_ml_fix
+from services.tracking.localization.locators import MLLocator
+from services.tracking.localization.multilateration import ml_fix, road_ml_fix
+from services.tracking.localization.road_index import NearRoads, RoadIndex
 from services.tracking.localization.sparse import Readings
 from shared.arrays import FloatArray
 from shared.roads import RoadNetwork
 
-__all__ = ["RoadMLLocator", "RoadProjectionLocator"]
+__all__ = ["RoadMLLocator", "RoadProjectionLocator", "warm_up"]
 
 
 @dataclass(frozen=True)
@@ -41,23 +44,45 @@ class _RoadLocator:
     network: RoadNetwork
     snap_m: float
 
+    @cached_property
+    def index(self) -> RoadIndex:
+        """The network's segments by cell, for the roads near each fix."""
+        return RoadIndex(self.network)
+
     def _projected(
-        self, rssi: Rssi, channel: ChannelParams
-    ) -> tuple[FixBatch, npt.NDArray[np.bool_], FloatArray]:
+        self, rssi: Rssi, channel: ChannelParams, radius_m: float
+    ) -> tuple[FixBatch, npt.NDArray[np.bool_], FloatArray, NearRoads]:
         """The fixes of ``inner`` with the road, tangent, along and its variance of their
-        projection, which of them are near a road, and their projections."""
+        projection, which of them are near a road, their projections, and every road
+        within ``radius_m`` (at least ``snap_m``) of each."""
         fx = self.inner.locate(rssi, channel)
-        if len(fx) == 0:
-            return fx, np.zeros(0, dtype=bool), np.zeros((0, 2))
-        proj = self.network.project(fx.xy)
-        near = fx.ok & (proj.distance_m <= self.snap_m)
+        n = len(fx)
+        roads = self.index.within(fx.xy, max(radius_m, self.snap_m))
+        nearest = roads.nearest(n)
+        found = nearest >= 0
+        rows = nearest[found]
+        on_road = np.zeros((n, 2))
+        tangent = np.zeros((n, 2))
+        along = np.zeros(n)
+        distance = np.full(n, np.inf)
+        seg = roads.segment[rows]
+        on_road[found] = roads.xy[rows]
+        tangent[found] = self.network.seg_tangent[seg]
+        along[found] = roads.along_m[rows]
+        distance[found] = roads.distance_m[rows]
+        road_of = np.full(n, -1, dtype=np.int64)
+        road_of[found] = roads.road[rows]
+        far = np.flatnonzero(~found & np.all(np.isfinite(fx.xy), axis=1))
+        if far.size:  # no road within the radius: the nearest one, however far
+            proj = self.network.project(fx.xy[far])
+            on_road[far], tangent[far], along[far] = proj.xy, proj.tangent, proj.along_m
+            distance[far], road_of[far] = proj.distance_m, proj.road_idx
+        near = fx.ok & (distance <= self.snap_m)
         road = fx.road.copy()
-        road[near] = proj.road_idx[near]
-        tangent = np.array(proj.tangent, dtype=float)
-        along = np.array(proj.along_m, dtype=float)
-        var_along = np.einsum("ki,kij,kj->k", proj.tangent, fx.cov, proj.tangent)
+        road[near] = road_of[near]
+        var_along = np.einsum("ki,kij,kj->k", tangent, fx.cov, tangent)
         out = replace(fx, road=road, tangent=tangent, along=along, var_along=var_along)
-        return out, near, np.asarray(proj.xy, dtype=float)
+        return out, near, on_road, roads
 
 
 @dataclass(frozen=True)
@@ -65,7 +90,7 @@ class RoadProjectionLocator(_RoadLocator):
     """Fixes of ``inner`` projected onto the nearest road within ``snap_m``."""
 
     def locate(self, rssi: Rssi, channel: ChannelParams) -> FixBatch:
-        out, near, on_road = self._projected(rssi, channel)
+        out, near, on_road, _ = self._projected(rssi, channel, self.snap_m)
         if np.any(near):
             xy = out.xy.copy()
             xy[near] = on_road[near]
@@ -81,14 +106,24 @@ class RoadMLLocator(_RoadLocator):
     candidate_m: float
     var_scale: float
     window_m: float = 15.0
+    step_m: float = 2.0
     iters: int = 4
 
     def locate(self, rssi: Rssi, channel: ChannelParams) -> FixBatch:
-        out, near, _ = self._projected(rssi, channel)
+        out, near, _, roads = self._projected(rssi, channel, self.candidate_m)
         if not np.any(near):
             return out
         ch = channel
         sel = np.flatnonzero(near)
+        # the candidates: every road within candidate_m of a near fix, else its nearest
+        local = np.full(len(out), -1, dtype=np.intp)
+        local[sel] = np.arange(sel.size)
+        pair = np.flatnonzero(near[roads.point] & (roads.distance_m <= self.candidate_m))
+        has_pair = np.zeros(len(out), dtype=bool)
+        has_pair[roads.point[pair]] = True
+        missing = sel[~has_pair[sel]]
+        if missing.size:
+            pair = np.concatenate([pair, roads.nearest(len(out))[missing]])
         r = road_ml_fix(
             rssi.take(sel) if isinstance(rssi, Readings) else rssi[sel],
             self.anchors,
@@ -98,8 +133,10 @@ class RoadMLLocator(_RoadLocator):
             ch.h_m,
             self.network,
             x0=out.xy[sel],
-            candidate_m=self.candidate_m,
+            candidates=(local[roads.point[pair]], roads.road[pair]),
+            along0=roads.along_m[pair],
             window_m=self.window_m,
+            step_m=self.step_m,
             iters=self.iters,
         )
         good = r.ok
@@ -113,3 +150,27 @@ class RoadMLLocator(_RoadLocator):
         tangent[sel_ok] = r.tangent[good]
         road[sel[~good]] = -1
         return replace(out, xy=xy, road=road, along=along, var_along=var_along, tangent=tangent)
+
+
+def warm_up() -> None:
+    """Compile, or load from the cache, every compiled kernel of the locators, with the
+    argument types of a live batch (a ``RoadNetwork``'s arrays are read-only), on a tiny
+    site: a service's first batch then costs what any other does."""
+    network = RoadNetwork(
+        [("a", [(0.0, 0.0), (20.0, 0.0), (20.0, 20.0)]), ("b", [(0.0, 6.0), (20.0, 6.0)])]
+    )
+    anchors = np.array([[0.0, 1.0], [5.0, -1.0], [10.0, 1.0], [15.0, -1.0], [20.0, 1.0]])
+    anchors.setflags(write=False)  # as a site's sensor positions are
+    p0 = np.full(len(anchors), -40.0)
+    channel = ChannelParams(p0, 2.7, 5.0, 1.5)
+    counts = [5, 4, 1]
+    cols = [0, 1, 2, 3, 4, 4, 3, 2, 1, 0]
+    values = [-50.0, -55.0, -62.0, -66.0, -70.0, -52.0, -56.0, -60.0, -68.0, -58.0]
+    readings = Readings.from_flat(counts, cols, values, len(anchors))
+    inner = MLLocator(anchors, 1.0)
+    RoadMLLocator(inner, network, 25.0, anchors=anchors, candidate_m=25.0, var_scale=1.0).locate(
+        readings, channel
+    )
+    RoadProjectionLocator(inner, network, 25.0).locate(readings, channel)
+    road_ml_fix(readings, anchors, p0, 2.7, 5.0, 1.5, network)
+    ml_fix(readings.dense(), anchors, p0, 2.7, 5.0, 1.5)

@@ -71,34 +71,13 @@ class Readings:
         """From the readings of N reports laid end to end: ``counts[i]`` of report i, each
         a sensor index in ``cols`` (-1: unknown, dropped) and an RSSI in ``values`` (a
         non-finite one dropped); a sensor heard twice in a report keeps its strongest."""
-        cnt = np.asarray(counts, dtype=np.intp)
-        col = np.asarray(cols, dtype=np.intp)
-        val = np.asarray(values, dtype=float)
-        n = cnt.shape[0]
-        row = np.repeat(np.arange(n, dtype=np.intp), cnt)
-        keep = (col >= 0) & np.isfinite(val)
-        if not keep.all():
-            row, col, val = row[keep], col[keep], val[keep]
-        # by report, then sensor; a sensor heard twice in a report (rare) keeps its strongest
-        key = row * max(n_sensors, 1) + col
-        order = np.argsort(key, kind="stable")
-        sorted_key = key[order]
-        if sorted_key.size > 1 and np.any(sorted_key[1:] == sorted_key[:-1]):
-            order = np.lexsort((-val, col, row))
-            row, col, val = row[order], col[order], val[order]
-            first = np.ones(row.size, dtype=bool)
-            first[1:] = (row[1:] != row[:-1]) | (col[1:] != col[:-1])
-            row, col, val = row[first], col[first], val[first]
-        else:
-            row, col, val = row[order], col[order], val[order]
-        per_row = np.bincount(row, minlength=n)
-        start = np.concatenate([[0], np.cumsum(per_row)[:-1]]).astype(np.intp)
-        slot = np.arange(row.size, dtype=np.intp) - start[row]
-        width = max(int(per_row.max(initial=0)), 1)
-        idx = np.full((n, width), -1, dtype=np.intp)
-        rssi = np.full((n, width), np.nan)
-        idx[row, slot] = col
-        rssi[row, slot] = val
+        from services.tracking.localization import kernels
+
+        idx, rssi = kernels.from_flat(
+            np.ascontiguousarray(counts, dtype=np.intp),
+            np.ascontiguousarray(cols, dtype=np.intp),
+            np.ascontiguousarray(values, dtype=float),
+        )
         return cls(idx, rssi, n_sensors)
 
     @classmethod
