@@ -24,6 +24,7 @@ from rich.console import Console
 from rich.table import Table
 
 from services.tracking.calibration.worker import REFIT_MODES, RefitMode, make_refitter
+from services.tracking.localization.road_constraint import warm_up
 from services.tracking.tracker import Tracker, TrackerConfig
 from shared.contracts import RssiReport
 from shared.site import Site, load_site
@@ -96,7 +97,9 @@ class RefitRun:
 
 
 def run_mode(site: Site, ticks: Sequence[Sequence[RssiReport]], mode: RefitMode) -> RefitRun:
-    """Track ``ticks`` with refits ``mode`` and time every step."""
+    """Track ``ticks`` with refits ``mode`` and time every step (the kernels loaded first,
+    as the tracking service does before serving)."""
+    warm_up()
     refitter = make_refitter(mode)
     tracker = Tracker(wrong_channel(site), TrackerConfig(), refitter=refitter)
     sched = tracker.calibration

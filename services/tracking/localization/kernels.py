@@ -19,8 +19,18 @@ import numpy.typing as npt
 from numba import njit
 
 from shared.arrays import FloatArray, IntArray
+from shared.roads import RoadNetwork
 
-__all__ = ["compact", "from_flat", "jit", "lm_fix", "road_fix", "wapm_start"]
+__all__ = [
+    "Network",
+    "compact",
+    "from_flat",
+    "jit",
+    "lm_fix",
+    "network_arrays",
+    "road_fix",
+    "wapm_start",
+]
 
 LN10 = math.log(10.0)
 LAM_MAX = 1e12
@@ -28,6 +38,15 @@ LAM_MAX = 1e12
 # compiled code is cached beside this module; where that folder is read-only (an
 # installed image), under NUMBA_CACHE_DIR or the user's cache
 jit = njit(cache=True, nogil=True, error_model="numpy")
+
+# a road network's arrays: lengths, first segment and segment count of each road, and each
+# segment's start and end point, start along its road, length and unit tangent
+Network = tuple[
+    FloatArray, IntArray, IntArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray
+]
+Work = tuple[
+    FloatArray, npt.NDArray[np.float32], FloatArray, FloatArray, IntArray, IntArray, FloatArray
+]
 
 
 @jit
@@ -90,20 +109,26 @@ def lm_fix(
     h2: float,
     iters: int,
     tol_m: float,
-) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Levenberg-Marquardt of every report from ``(x0, y0)``: positions and, at them,
-    ``(4, N)`` cost and ``J'J`` (11, 12, 22)."""
+    n_used: IntArray,
+    min_sensors: int,
+    sigma2: float,
+    inflate: bool,
+) -> tuple[FloatArray, FloatArray, npt.NDArray[np.bool_]]:
+    """Levenberg-Marquardt of every report from ``(x0, y0)``: positions ``(N, 2)``, their
+    covariances ``sigma2 (J'J)^-1`` ``(N, 2, 2)`` (times the reduced chi-square when above 1
+    and ``inflate``), and whether each is well posed (at least ``min_sensors`` heard, ``J'J``
+    regular, finite)."""
     n = x0.shape[0]
     k1 = 5.0 * gamma / LN10
-    xs = x0.copy()
-    ys = y0.copy()
-    info = np.empty((4, n))
+    xy = np.empty((n, 2))
+    cov = np.empty((n, 2, 2))
+    well = np.zeros(n, dtype=np.bool_)
     cur = np.empty(9)
     trial = np.empty(9)
     tol2 = tol_m * tol_m
     for j in range(n):
-        x = xs[j]
-        y = ys[j]
+        x = x0[j]
+        y = y0[j]
         _normal2(ax, ay, r0, w, j, x, y, k1, h2, cur)
         lam = 1e-3
         for _ in range(iters):
@@ -130,13 +155,25 @@ def lm_fix(
                 lam = min(lam * 10.0, LAM_MAX)
             if not (sx * sx + sy * sy > tol2 and lam < LAM_MAX):
                 break
-        xs[j] = x
-        ys[j] = y
-        info[0, j] = cur[0]
-        info[1, j] = cur[1]
-        info[2, j] = cur[2]
-        info[3, j] = cur[3]
-    return xs, ys, info
+        xy[j, 0] = x
+        xy[j, 1] = y
+        a11, a12, a22 = cur[1], cur[2], cur[3]
+        det = a11 * a22 - a12 * a12
+        well[j] = (
+            n_used[j] >= max(min_sensors, 1)
+            and math.isfinite(det)
+            and det > 1e-12 * (a11 + a22) ** 2
+            and math.isfinite(x)
+            and math.isfinite(y)
+        )
+        scale = sigma2
+        if inflate:
+            scale *= max(1.0, cur[0] / (max(n_used[j] - 2, 1) * sigma2))
+        d = det if well[j] else 1.0
+        cov[j, 0, 0] = scale * a22 / d
+        cov[j, 1, 1] = scale * a11 / d
+        cov[j, 0, 1] = cov[j, 1, 0] = -scale * a12 / d
+    return xy, cov, well
 
 
 @jit
@@ -438,6 +475,118 @@ def _segment_at(seg_s0: FloatArray, first: int, last: int, s: float) -> int:
 
 
 @jit
+def _fix_one(
+    ax: FloatArray,
+    ay: FloatArray,
+    r0: FloatArray,
+    w: FloatArray,
+    j: int,
+    roads: IntArray,
+    s0s: FloatArray,
+    count: int,
+    offsets: FloatArray,
+    step_m: float,
+    refine: int,
+    refine_margin: float,
+    net: Network,
+    k1: float,
+    h2: float,
+    iters: int,
+    work: Work,
+) -> tuple[int, float, float, float]:
+    """Road-constrained maximum likelihood of report ``j`` on its ``count`` candidate
+    roads (``roads``, starts ``s0s``): the grid's two lowest basins of each road; the
+    ``refine`` lowest of them within ``refine_margin`` of the lowest (the lowest always),
+    each refined on ``+- step_m`` split at the road's vertices; the lowest cost wins (ties:
+    the lower road index). Returns the road (-1 if none), along-road coordinate, cost and
+    Gauss-Newton curvature (halved)."""
+    lengths, first_seg, n_seg, seg_a, seg_b, seg_s0, seg_len, seg_tangent = net
+    gbuf, hbuf, rbuf, b_cost, b_key, b_road, b_s = work
+    nb = 0
+    for r in range(count):
+        rd = roads[r]
+        s1, c1, s2, c2 = _grid_row(
+            ax, ay, r0, w, j, rd, s0s[r], offsets, lengths, first_seg, n_seg, seg_a, seg_b,
+            seg_s0, seg_len, k1, h2, gbuf, hbuf,
+        )  # fmt: skip
+        # ties break as if the first minima of every road came before the second ones
+        for key, s_b, c_b in ((r, s1, c1), (count + r, s2, c2)):
+            t = nb
+            while t > 0 and (b_cost[t - 1] > c_b or (b_cost[t - 1] == c_b and b_key[t - 1] > key)):
+                b_cost[t] = b_cost[t - 1]
+                b_key[t] = b_key[t - 1]
+                b_road[t] = b_road[t - 1]
+                b_s[t] = b_s[t - 1]
+                t -= 1
+            b_cost[t] = c_b
+            b_key[t] = key
+            b_road[t] = rd
+            b_s[t] = s_b
+            nb += 1
+    best_road = -1
+    best_s = 0.0
+    best_cost = np.inf
+    best_info = 0.0
+    if nb == 0:
+        return best_road, best_s, best_cost, best_info
+    lowest = b_cost[0]
+    for t in range(min(max(refine, 1), nb)):
+        if t > 0 and not (math.isfinite(b_cost[t]) and b_cost[t] <= lowest + refine_margin):
+            continue
+        rd = b_road[t]
+        first = first_seg[rd]
+        last = first + n_seg[rd] - 1
+        length = lengths[rd]
+        lo = max(b_s[t] - step_m, 0.0)
+        hi = min(b_s[t] + step_m, length)
+        k_lo = _segment_at(seg_s0, first, last, min(max(lo, 0.0), length))
+        k_hi = max(k_lo, _segment_at(seg_s0, first, last, min(max(hi, 0.0), length)))
+        if k_hi > first and seg_s0[k_hi] >= hi and k_hi > k_lo:
+            k_hi -= 1
+        for k in range(k_lo, k_hi + 1):
+            kk = min(k, last)
+            sv, c, info = _refine_row(
+                ax, ay, r0, w, j, kk, b_s[t], max(lo, seg_s0[kk]),
+                min(hi, seg_s0[kk] + seg_len[kk]), seg_a, seg_tangent, seg_s0, k1, h2, iters,
+                rbuf,
+            )  # fmt: skip
+            if c < best_cost or (c == best_cost and rd < best_road):
+                best_cost = c
+                best_road = rd
+                best_s = sv
+                best_info = info
+    return best_road, best_s, best_cost, best_info
+
+
+@jit
+def _work(m: int, g: int, rows: int) -> Work:
+    """Work space of ``_fix_one`` for ``m`` readings, ``g`` grid points and ``rows`` roads."""
+    return (
+        np.empty((3, g)),
+        np.empty((4, max(g, m)), dtype=np.float32),
+        np.empty((4, max(m, 4))),
+        np.empty(2 * rows),
+        np.empty(2 * rows, dtype=np.intp),
+        np.empty(2 * rows, dtype=np.intp),
+        np.empty(2 * rows),
+    )
+
+
+@jit
+def _point_at(net: Network, rd: int, s: float, out_xy: FloatArray, out_t: FloatArray) -> None:
+    """The point and unit tangent at ``s`` (clipped) on road ``rd`` into ``out_xy``, ``out_t``."""
+    lengths, first_seg, n_seg, seg_a, seg_b, seg_s0, seg_len, seg_tangent = net
+    first = first_seg[rd]
+    s = min(max(s, 0.0), lengths[rd])
+    k = _segment_at(seg_s0, first, first + n_seg[rd] - 1, s)
+    u = min(max((s - seg_s0[k]) / seg_len[k], 0.0), 1.0)
+    out_xy[0] = seg_a[k, 0] + u * (seg_b[k, 0] - seg_a[k, 0])
+    out_xy[1] = seg_a[k, 1] + u * (seg_b[k, 1] - seg_a[k, 1])
+    out_t[0] = seg_tangent[k, 0]
+    out_t[1] = seg_tangent[k, 1]
+
+
+@jit
 def road_fix(
     ax: FloatArray,
     ay: FloatArray,
@@ -450,107 +599,51 @@ def road_fix(
     step_m: float,
     refine: int,
     refine_margin: float,
-    lengths: FloatArray,
-    first_seg: IntArray,
-    n_seg: IntArray,
-    seg_a: FloatArray,
-    seg_b: FloatArray,
-    seg_s0: FloatArray,
-    seg_len: FloatArray,
-    seg_tangent: FloatArray,
+    net: Network,
     gamma: float,
     h2: float,
     iters: int,
 ) -> tuple[IntArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-    """Road-constrained maximum likelihood of every report (``multilateration``'s
-    ``road_ml_fix``): report ``j``'s candidate roads are rows ``row_start[j]`` to
-    ``row_start[j + 1]`` of ``road`` and ``s0``. Per report: the grid's two lowest basins
-    of each road; the ``refine`` lowest of them within ``refine_margin`` of the lowest
-    (the lowest always), each refined on ``+- step_m`` split at the road's vertices; the
-    lowest cost wins (ties: the lower road index). Returns the road, along-road
-    coordinate, cost, Gauss-Newton curvature, point ``(N, 2)`` and tangent ``(N, 2)``."""
+    """``_fix_one`` of every report, its candidates rows ``row_start[j]`` to
+    ``row_start[j + 1]`` of ``road`` and ``s0``: the road, along-road coordinate, cost,
+    Gauss-Newton curvature, point ``(N, 2)`` and tangent ``(N, 2)``."""
     n = row_start.shape[0] - 1
-    m = ax.shape[0]
-    g = offsets.shape[0]
     k1 = 5.0 * gamma / LN10
-    n_rows = road.shape[0]
     out_road = np.full(n, -1, dtype=np.intp)
     out_s = np.zeros(n)
     out_cost = np.full(n, np.inf)
     out_info = np.zeros(n)
     out_xy = np.zeros((n, 2))
     out_t = np.zeros((n, 2))
-    gbuf = np.empty((3, g))
-    hbuf = np.empty((4, max(g, m)), dtype=np.float32)
-    rbuf = np.empty((4, max(m, 4)))
-    widest = 0
+    widest = 1
     for j in range(n):
         widest = max(widest, row_start[j + 1] - row_start[j])
-    b_cost = np.empty(2 * widest)
-    b_key = np.empty(2 * widest, dtype=np.intp)
-    b_road = np.empty(2 * widest, dtype=np.intp)
-    b_s = np.empty(2 * widest)
+    work = _work(ax.shape[0], offsets.shape[0], widest)
     for j in range(n):
-        nb = 0
-        for r in range(row_start[j], row_start[j + 1]):
-            rd = road[r]
-            s1, c1, s2, c2 = _grid_row(
-                ax, ay, r0, w, j, rd, s0[r], offsets, lengths, first_seg, n_seg, seg_a, seg_b,
-                seg_s0, seg_len, k1, h2, gbuf, hbuf,
-            )  # fmt: skip
-            # the first minima of every row before the second ones: ties break so
-            for key, s_b, c_b in ((r, s1, c1), (n_rows + r, s2, c2)):
-                t = nb
-                while t > 0 and (
-                    b_cost[t - 1] > c_b or (b_cost[t - 1] == c_b and b_key[t - 1] > key)
-                ):
-                    b_cost[t] = b_cost[t - 1]
-                    b_key[t] = b_key[t - 1]
-                    b_road[t] = b_road[t - 1]
-                    b_s[t] = b_s[t - 1]
-                    t -= 1
-                b_cost[t] = c_b
-                b_key[t] = key
-                b_road[t] = rd
-                b_s[t] = s_b
-                nb += 1
-        if nb == 0:
-            continue
-        lowest = b_cost[0]
-        for t in range(min(max(refine, 1), nb)):
-            if t > 0 and not (math.isfinite(b_cost[t]) and b_cost[t] <= lowest + refine_margin):
-                continue
-            rd = b_road[t]
-            first = first_seg[rd]
-            last = first + n_seg[rd] - 1
-            length = lengths[rd]
-            lo = max(b_s[t] - step_m, 0.0)
-            hi = min(b_s[t] + step_m, length)
-            k_lo = _segment_at(seg_s0, first, last, min(max(lo, 0.0), length))
-            k_hi = max(k_lo, _segment_at(seg_s0, first, last, min(max(hi, 0.0), length)))
-            if k_hi > first and seg_s0[k_hi] >= hi and k_hi > k_lo:
-                k_hi -= 1
-            for k in range(k_lo, k_hi + 1):
-                kk = min(k, last)
-                s, c, info = _refine_row(
-                    ax, ay, r0, w, j, kk, b_s[t], max(lo, seg_s0[kk]),
-                    min(hi, seg_s0[kk] + seg_len[kk]), seg_a, seg_tangent, seg_s0, k1, h2,
-                    iters, rbuf,
-                )  # fmt: skip
-                if c < out_cost[j] or (c == out_cost[j] and rd < out_road[j]):
-                    out_cost[j] = c
-                    out_road[j] = rd
-                    out_s[j] = s
-                    out_info[j] = info
-        rd = out_road[j]
-        if rd < 0:
-            continue
-        first = first_seg[rd]
-        s = min(max(out_s[j], 0.0), lengths[rd])
-        k = _segment_at(seg_s0, first, first + n_seg[rd] - 1, s)
-        u = min(max((s - seg_s0[k]) / seg_len[k], 0.0), 1.0)
-        out_xy[j, 0] = seg_a[k, 0] + u * (seg_b[k, 0] - seg_a[k, 0])
-        out_xy[j, 1] = seg_a[k, 1] + u * (seg_b[k, 1] - seg_a[k, 1])
-        out_t[j, 0] = seg_tangent[k, 0]
-        out_t[j, 1] = seg_tangent[k, 1]
+        lo = row_start[j]
+        rd, sv, c, info = _fix_one(
+            ax, ay, r0, w, j, road[lo:], s0[lo:], row_start[j + 1] - lo, offsets, step_m,
+            refine, refine_margin, net, k1, h2, iters, work,
+        )  # fmt: skip
+        out_road[j], out_s[j], out_cost[j], out_info[j] = rd, sv, c, info
+        if rd >= 0:
+            _point_at(net, rd, sv, out_xy[j], out_t[j])
     return out_road, out_s, out_cost, out_info, out_xy, out_t
+
+
+def network_arrays(network: RoadNetwork) -> Network:
+    """The arrays of ``network`` the kernels take (``Network``)."""
+    n = network
+    return (
+        n.lengths_m, n.road_first_seg, n.road_n_seg, n.seg_a, n.seg_b, n.seg_s0, n.seg_len,
+        n.seg_tangent,
+    )  # fmt: skip
+
+
+def read_only(a: FloatArray) -> FloatArray:
+    """A C-contiguous read-only view of ``a`` (a copy only if it is not contiguous): a
+    kernel compiles once for its arguments' types, and writable and read-only arrays are
+    types of their own, so the callers of a kernel pass one kind."""
+    out = np.ascontiguousarray(a).view()
+    out.flags.writeable = False
+    return out

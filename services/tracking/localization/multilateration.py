@@ -170,12 +170,12 @@ def _from_readings(rd: Readings, anchors: npt.ArrayLike, p0: npt.ArrayLike) -> _
     a = np.asarray(anchors, dtype=float)
     if a.shape != (rd.n_sensors, 2):
         raise ValueError(f"anchors ({rd.n_sensors}, 2) expected, got {a.shape}")
-    p = np.ascontiguousarray(np.broadcast_to(np.asarray(p0, dtype=float), (rd.n_sensors,)))
+    p = np.broadcast_to(np.asarray(p0, dtype=float), (rd.n_sensors,))
     ax, ay, r0, w, n_used = kernels.compact(
         np.ascontiguousarray(rd.idx, dtype=np.intp),
         np.ascontiguousarray(rd.rssi, dtype=float),
-        np.ascontiguousarray(a),
-        p,
+        kernels.read_only(a),
+        kernels.read_only(p),
     )
     return _Heard(ax=ax, ay=ay, r0=r0, w=w, n_used=n_used)
 
@@ -243,26 +243,10 @@ def ml_fix(
     hd_cols = np.asarray(anchors).shape[0]
     p = _start_xy(hd, k_start) if x0 is None else np.array(x0, dtype=float).reshape(n, 2)
     x, y = np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1])
-    x, y, info = kernels.lm_fix(hd.ax, hd.ay, hd.r0, hd.w, x, y, gamma, h_m * h_m, iters, tol_m)
-    cost, a11, a12, a22 = info
-    det = a11 * a22 - a12 * a12
-    well = (
-        (hd.n_used >= max(min_sensors, 1))
-        & np.isfinite(det)
-        & (det > 1e-12 * (a11 + a22) ** 2)
-        & np.isfinite(x)
-        & np.isfinite(y)
-    )
-    safe = np.where(well, det, 1.0)
-    scale = np.full(n, sigma_db**2)
-    if inflate:
-        dof = np.maximum(hd.n_used - 2, 1)
-        scale = scale * np.maximum(1.0, cost / (dof * sigma_db**2))
-    cov = np.empty((n, 2, 2))
-    cov[:, 0, 0] = scale * a22 / safe
-    cov[:, 1, 1] = scale * a11 / safe
-    cov[:, 0, 1] = cov[:, 1, 0] = -scale * a12 / safe
-    xy = np.column_stack([x, y])
+    xy, cov, well = kernels.lm_fix(
+        hd.ax, hd.ay, hd.r0, hd.w, x, y, float(gamma), h_m * h_m, int(iters), float(tol_m),
+        hd.n_used, int(min_sensors), float(sigma_db) ** 2, bool(inflate),
+    )  # fmt: skip
     ok = well.copy()
     fell_back = np.zeros(n, dtype=bool)
     bad = ~well
@@ -423,8 +407,7 @@ def road_ml_fix(
     road, along, cost, fisher, xy, tangent = kernels.road_fix(
         hd.ax, hd.ay, hd.r0, hd.w, row_start, np.ascontiguousarray(rd[order]),
         np.ascontiguousarray(s0[order]), np.arange(-window_m, window_m + 0.5 * step_m, step_m),
-        float(step_m), int(refine), float(refine_margin), net.lengths_m, net.road_first_seg,
-        net.road_n_seg, net.seg_a, net.seg_b, net.seg_s0, net.seg_len, net.seg_tangent,
+        float(step_m), int(refine), float(refine_margin), kernels.network_arrays(net),
         float(gamma), h_m * h_m, int(iters),
     )  # fmt: skip
     ok = (hd.n_used >= max(min_sensors, 1)) & (fisher > 0)

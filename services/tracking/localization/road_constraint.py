@@ -27,13 +27,15 @@ from services.tracking.localization.base import (
     Rssi,
 )
 from services.tracking.localization.locators import MLLocator
-from services.tracking.localization.multilateration import ml_fix, road_ml_fix
+from services.tracking.localization.multilateration import _compact, ml_fix, road_ml_fix
 from services.tracking.localization.road_index import NearRoads, RoadIndex
 from services.tracking.localization.sparse import Readings
 from shared.arrays import FloatArray
 from shared.roads import RoadNetwork
 
 __all__ = ["RoadMLLocator", "RoadProjectionLocator", "warm_up"]
+
+ROAD_MIN_SENSORS = 2  # heard readings a road-constrained fix needs (``road_ml_fix``'s)
 
 
 @dataclass(frozen=True)
@@ -110,46 +112,42 @@ class RoadMLLocator(_RoadLocator):
     iters: int = 4
 
     def locate(self, rssi: Rssi, channel: ChannelParams) -> FixBatch:
-        out, near, _, roads = self._projected(rssi, channel, self.candidate_m)
-        if not np.any(near):
-            return out
+        fx = self.inner.locate(rssi, channel)
+        n = len(fx)
+        if n == 0:
+            return fx
         ch = channel
-        sel = np.flatnonzero(near)
-        # the candidates: every road within candidate_m of a near fix, else its nearest
-        local = np.full(len(out), -1, dtype=np.intp)
-        local[sel] = np.arange(sel.size)
-        pair = np.flatnonzero(near[roads.point] & (roads.distance_m <= self.candidate_m))
-        has_pair = np.zeros(len(out), dtype=bool)
-        has_pair[roads.point[pair]] = True
-        missing = sel[~has_pair[sel]]
-        if missing.size:
-            pair = np.concatenate([pair, roads.nearest(len(out))[missing]])
-        r = road_ml_fix(
-            rssi.take(sel) if isinstance(rssi, Readings) else rssi[sel],
-            self.anchors,
-            ch.p0_dbm,
-            ch.gamma,
-            ch.sigma_db,
-            ch.h_m,
-            self.network,
-            x0=out.xy[sel],
-            candidates=(local[roads.point[pair]], roads.road[pair]),
-            along0=roads.along_m[pair],
+        hd = _compact(rssi, self.anchors, ch.p0_dbm)
+        r = self.index.locate_on_roads(
+            (hd.ax, hd.ay, hd.r0, hd.w),
+            fx.xy,
+            fx.ok,
+            snap_m=self.snap_m,
+            candidate_m=self.candidate_m,
+            gamma=ch.gamma,
+            h_m=ch.h_m,
             window_m=self.window_m,
             step_m=self.step_m,
             iters=self.iters,
         )
-        good = r.ok
-        sel_ok = sel[good]
-        xy, road, along = out.xy.copy(), out.road.copy(), out.along.copy()
-        var_along, tangent = out.var_along.copy(), out.tangent.copy()
-        road[sel_ok] = r.road_idx[good]
-        along[sel_ok] = r.along_m[good]
-        var_along[sel_ok] = r.var_along[good] * self.var_scale
-        xy[sel_ok] = r.xy[good]
-        tangent[sel_ok] = r.tangent[good]
-        road[sel[~good]] = -1
-        return replace(out, xy=xy, road=road, along=along, var_along=var_along, tangent=tangent)
+        found = r.road >= 0
+        tangent = np.zeros((n, 2))
+        tangent[found] = self.network.seg_tangent[r.segment[found]]
+        along = np.where(found, r.along_m, 0.0)
+        far = np.flatnonzero(~found & np.all(np.isfinite(fx.xy), axis=1))
+        if far.size:  # no road within the radius: the nearest one, however far
+            proj = self.network.project(fx.xy[far])
+            tangent[far], along[far] = proj.tangent, proj.along_m
+        var_along = np.einsum("ki,kij,kj->k", tangent, fx.cov, tangent)
+        near = fx.ok & found & (r.distance_m <= self.snap_m)
+        good = near & (r.fix_road >= 0) & (hd.n_used >= ROAD_MIN_SENSORS) & (r.fix_info > 0)
+        road = np.where(good, r.fix_road, np.where(near, -1, fx.road))
+        xy = np.where(good[:, None], r.fix_xy, fx.xy)
+        tangent = np.where(good[:, None], r.fix_tangent, tangent)
+        along = np.where(good, r.fix_along_m, along)
+        var_road = ch.sigma_db**2 / np.where(good, r.fix_info, 1.0) * self.var_scale
+        var_along = np.where(good, var_road, var_along)
+        return replace(fx, xy=xy, road=road, along=along, var_along=var_along, tangent=tangent)
 
 
 def warm_up() -> None:

@@ -15,12 +15,17 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
-from services.tracking.localization.kernels import jit
+from services.tracking.localization.kernels import LN10, Network, _fix_one, _point_at, _work, jit
 from shared.arrays import FloatArray, IntArray
 from shared.roads import RoadNetwork
 
-__all__ = ["NearRoads", "RoadIndex"]
+__all__ = ["NearRoads", "RoadIndex", "RoadsFix"]
+
+
+# the cells: origin x, y, cell size, cells along x and y, and each cell's segments (CSR)
+Grid = tuple[float, float, float, int, int, IntArray, IntArray]
 
 
 @dataclass(frozen=True)
@@ -138,6 +143,187 @@ def _within(
     return o_pt[:count], o_rd[:count], sg, along, fx, fy, np.sqrt(o_d2[:count])
 
 
+@jit
+def _scan(
+    x: float,
+    y: float,
+    radius: float,
+    grid: Grid,
+    seg_a: FloatArray,
+    seg_b: FloatArray,
+    seg_len: FloatArray,
+    seg_road: IntArray,
+    best_d2: FloatArray,
+    best_seg: IntArray,
+    best_u: FloatArray,
+    touched: IntArray,
+) -> int:
+    """The roads with a segment within ``radius`` of ``(x, y)``: their count, the roads in
+    ``touched[:count]`` (ascending), each one's nearest segment, foot fraction and squared
+    distance in ``best_*`` (reset them with ``_reset`` after use)."""
+    x0, y0, cell_m, nx, ny, cell_start, cell_seg = grid
+    n_touched = 0
+    if not (math.isfinite(x) and math.isfinite(y)):
+        return 0
+    r2 = radius * radius
+    i_lo = max(math.floor((x - radius - x0) / cell_m), 0)
+    i_hi = min(math.floor((x + radius - x0) / cell_m), nx - 1)
+    j_lo = max(math.floor((y - radius - y0) / cell_m), 0)
+    j_hi = min(math.floor((y + radius - y0) / cell_m), ny - 1)
+    for i in range(i_lo, i_hi + 1):
+        for j in range(j_lo, j_hi + 1):
+            c = i * ny + j
+            for k in range(cell_start[c], cell_start[c + 1]):
+                sg = cell_seg[k]
+                ax = seg_a[sg, 0]
+                ay = seg_a[sg, 1]
+                abx = seg_b[sg, 0] - ax
+                aby = seg_b[sg, 1] - ay
+                u = ((x - ax) * abx + (y - ay) * aby) / (seg_len[sg] * seg_len[sg])
+                u = min(max(u, 0.0), 1.0)
+                dx = x - (ax + u * abx)
+                dy = y - (ay + u * aby)
+                d2 = dx * dx + dy * dy
+                if d2 > r2:
+                    continue
+                rd = seg_road[sg]
+                if best_seg[rd] < 0:
+                    touched[n_touched] = rd
+                    n_touched += 1
+                if d2 < best_d2[rd] or (d2 == best_d2[rd] and sg < best_seg[rd]):
+                    best_d2[rd] = d2
+                    best_seg[rd] = sg
+                    best_u[rd] = u
+    touched[:n_touched] = np.sort(touched[:n_touched])
+    return n_touched
+
+
+@jit
+def _reset(best_d2: FloatArray, best_seg: IntArray, touched: IntArray, count: int) -> None:
+    """Forget the roads ``_scan`` found."""
+    for t in range(count):
+        best_d2[touched[t]] = np.inf
+        best_seg[touched[t]] = -1
+
+
+@jit
+def _locate_on_roads(
+    ax: FloatArray,
+    ay: FloatArray,
+    r0: FloatArray,
+    w: FloatArray,
+    xy: FloatArray,
+    ok: npt.NDArray[np.bool_],
+    snap_m: float,
+    candidate_m: float,
+    grid: Grid,
+    seg_road: IntArray,
+    net: Network,
+    offsets: FloatArray,
+    step_m: float,
+    refine: int,
+    refine_margin: float,
+    gamma: float,
+    h2: float,
+    iters: int,
+) -> tuple[
+    IntArray,
+    IntArray,
+    FloatArray,
+    FloatArray,
+    IntArray,
+    FloatArray,
+    FloatArray,
+    FloatArray,
+    FloatArray,
+    FloatArray,
+]:
+    """Per fix: the nearest road within ``max(snap_m, candidate_m)`` (road, segment, along,
+    distance; road -1 if none), and for an ``ok`` fix within ``snap_m`` of it the
+    road-constrained fix over the roads within ``candidate_m`` (the nearest if none is):
+    road (-1 if none), along, cost, curvature, point and tangent."""
+    lengths, _, _, seg_a, seg_b, seg_s0, seg_len, _ = net
+    n = xy.shape[0]
+    n_roads = lengths.shape[0]
+    k1 = 5.0 * gamma / LN10
+    radius = max(snap_m, candidate_m)
+    p_road = np.full(n, -1, dtype=np.intp)
+    p_seg = np.full(n, -1, dtype=np.intp)
+    p_along = np.zeros(n)
+    p_dist = np.full(n, np.inf)
+    f_road = np.full(n, -1, dtype=np.intp)
+    f_along = np.zeros(n)
+    f_cost = np.full(n, np.inf)
+    f_info = np.zeros(n)
+    f_xy = np.zeros((n, 2))
+    f_t = np.zeros((n, 2))
+    best_d2 = np.full(n_roads, np.inf)
+    best_seg = np.full(n_roads, -1, dtype=np.intp)
+    best_u = np.zeros(n_roads)
+    touched = np.empty(n_roads, dtype=np.intp)
+    roads = np.empty(n_roads, dtype=np.intp)
+    starts = np.empty(n_roads)
+    work = _work(ax.shape[0], offsets.shape[0], n_roads)
+    c2 = candidate_m * candidate_m
+    for j in range(n):
+        count = _scan(
+            xy[j, 0], xy[j, 1], radius, grid, seg_a, seg_b, seg_len, seg_road, best_d2,
+            best_seg, best_u, touched,
+        )  # fmt: skip
+        if count == 0:
+            continue
+        near = touched[0]
+        for t in range(1, count):
+            rd = touched[t]
+            if best_d2[rd] < best_d2[near] or (
+                best_d2[rd] == best_d2[near] and best_seg[rd] < best_seg[near]
+            ):
+                near = rd
+        sg = best_seg[near]
+        p_road[j] = near
+        p_seg[j] = sg
+        p_along[j] = seg_s0[sg] + best_u[near] * seg_len[sg]
+        p_dist[j] = math.sqrt(best_d2[near])
+        if ok[j] and p_dist[j] <= snap_m:
+            m = 0
+            for t in range(count):
+                rd = touched[t]
+                if best_d2[rd] <= c2:
+                    roads[m] = rd
+                    starts[m] = seg_s0[best_seg[rd]] + best_u[rd] * seg_len[best_seg[rd]]
+                    m += 1
+            if m == 0:
+                roads[0] = near
+                starts[0] = p_along[j]
+                m = 1
+            rd, sv, c, info = _fix_one(
+                ax, ay, r0, w, j, roads, starts, m, offsets, step_m, refine, refine_margin,
+                net, k1, h2, iters, work,
+            )  # fmt: skip
+            f_road[j], f_along[j], f_cost[j], f_info[j] = rd, sv, c, info
+            if rd >= 0:
+                _point_at(net, rd, sv, f_xy[j], f_t[j])
+        _reset(best_d2, best_seg, touched, count)
+    return p_road, p_seg, p_along, p_dist, f_road, f_along, f_cost, f_info, f_xy, f_t
+
+
+@dataclass(frozen=True)
+class RoadsFix:
+    """Per fix, the nearest road's projection (``road`` -1: none within the radius) and the
+    road-constrained fix (``fix_road`` -1: not near a road, or none found)."""
+
+    road: IntArray
+    segment: IntArray
+    along_m: FloatArray
+    distance_m: FloatArray
+    fix_road: IntArray
+    fix_along_m: FloatArray
+    fix_cost: FloatArray
+    fix_info: FloatArray
+    fix_xy: FloatArray
+    fix_tangent: FloatArray
+
+
 class RoadIndex:
     """Segments of ``network`` filed by square cells of ``cell_m`` (module doc)."""
 
@@ -175,3 +361,42 @@ class RoadIndex:
             net.seg_a, net.seg_b, net.seg_len, net.seg_road, net.seg_s0, net.n_roads,
         )  # fmt: skip
         return NearRoads(pt, rd, sg, along, np.column_stack([fx, fy]), dist)
+
+    @property
+    def grid(self) -> Grid:
+        """The cells as the kernels take them (``Grid``)."""
+        return (
+            self.x0, self.y0, self.cell_m, self.nx, self.ny, self.cell_start, self.cell_seg
+        )  # fmt: skip
+
+    def locate_on_roads(
+        self,
+        heard: tuple[FloatArray, FloatArray, FloatArray, FloatArray],
+        xy: FloatArray,
+        ok: npt.NDArray[np.bool_],
+        *,
+        snap_m: float,
+        candidate_m: float,
+        gamma: float,
+        h_m: float,
+        window_m: float,
+        step_m: float,
+        iters: int,
+        refine: int = 3,
+        refine_margin: float = 25.0,
+    ) -> RoadsFix:
+        """For fixes ``xy`` of the reports ``heard`` (the kernels' ``ax, ay, r0, w``): the
+        nearest road and, where a fix is ``ok`` and within ``snap_m`` of a road, the
+        road-constrained maximum likelihood (``multilateration.road_ml_fix``) over the
+        roads within ``candidate_m``."""
+        from services.tracking.localization.kernels import network_arrays
+
+        ax, ay, r0, w = heard
+        out = _locate_on_roads(
+            ax, ay, r0, w, np.ascontiguousarray(xy, dtype=float), np.ascontiguousarray(ok),
+            float(snap_m), float(candidate_m), self.grid, self.network.seg_road,
+            network_arrays(self.network), np.arange(-window_m, window_m + 0.5 * step_m, step_m),
+            float(step_m), int(refine), float(refine_margin), float(gamma), float(h_m) ** 2,
+            int(iters),
+        )  # fmt: skip
+        return RoadsFix(*out)
