@@ -77,6 +77,27 @@ def bench_localization(
     )
 
 
+@bench_app.command("forecast")
+def bench_forecast(
+    test_weeks: Annotated[int, typer.Option(min=1, help="Last weeks of the data held out")] = 8,
+    stride: Annotated[int, typer.Option(min=1, help="Score every n-th origin slot")] = 1,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Folder for the plots (e.g. docs)")
+    ] = None,
+) -> None:
+    """Free-space forecasts on the Dresden car parks: MAE per horizon beside three baselines,
+    interval coverage and the causality check (data/dresden-carparks)."""
+    from bench import forecast
+
+    result = forecast.run(test_weeks=test_weeks, stride=stride, console=Console(), out_dir=out)
+    keys = (
+        "bench", "ratio_vs_best_baseline_15", "ratio_vs_best_baseline_30",
+        "ratio_vs_best_baseline_60", "ratio_vs_best_baseline_120", "mae_60", "mae_pct_60",
+        "interval_coverage", "causal",
+    )  # fmt: skip
+    emit_json_line({k: result[k] for k in keys if k in result})
+
+
 @bench_app.command("accuracy")
 def bench_accuracy(
     runs: Annotated[int, typer.Option(help="Monte Carlo runs per scored configuration")] = 200,

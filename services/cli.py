@@ -537,9 +537,11 @@ def pairing_code(
 def _register_plugins() -> None:
     from field.replay.commands import register as register_replay
     from services.carparks.cli import carparks_app
+    from services.forecast.cli import forecast_app
 
     register_replay(app)
     app.add_typer(carparks_app, name="carparks")
+    app.add_typer(forecast_app, name="forecast")
     try:
         from bench.cli import bench_app
     except ImportError:  # an installation without the benchmarks
