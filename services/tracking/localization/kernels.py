@@ -13,6 +13,7 @@ stops on its own once it has converged.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -632,15 +633,17 @@ def road_fix(
 
 
 def network_arrays(network: RoadNetwork) -> Network:
-    """The arrays of ``network`` the kernels take (``Network``)."""
+    """The arrays of ``network`` the kernels take (``Network``), read-only whatever the
+    network's own flags (a network unpickled in a refit worker has writable arrays)."""
     n = network
+    ro = read_only
     return (
-        n.lengths_m, n.road_first_seg, n.road_n_seg, n.seg_a, n.seg_b, n.seg_s0, n.seg_len,
-        n.seg_tangent,
+        ro(n.lengths_m), ro(n.road_first_seg), ro(n.road_n_seg), ro(n.seg_a), ro(n.seg_b),
+        ro(n.seg_s0), ro(n.seg_len), ro(n.seg_tangent),
     )  # fmt: skip
 
 
-def read_only(a: FloatArray) -> FloatArray:
+def read_only(a: npt.NDArray[Any]) -> npt.NDArray[Any]:
     """A C-contiguous read-only view of ``a`` (a copy only if it is not contiguous): a
     kernel compiles once for its arguments' types, and writable and read-only arrays are
     types of their own, so the callers of a kernel pass one kind."""

@@ -353,12 +353,15 @@ class RoadIndex:
 
     def within(self, xy: FloatArray, radius_m: float) -> NearRoads:
         """Every road within ``radius_m`` of each point ``(N, 2)``, with its foot (module doc)."""
+        from services.tracking.localization.kernels import read_only as ro
+
         q = np.asarray(xy, dtype=float).reshape(-1, 2)
         net = self.network
         pt, rd, sg, along, fx, fy, dist = _within(
             np.ascontiguousarray(q[:, 0]), np.ascontiguousarray(q[:, 1]), float(radius_m),
             self.x0, self.y0, self.cell_m, self.nx, self.ny, self.cell_start, self.cell_seg,
-            net.seg_a, net.seg_b, net.seg_len, net.seg_road, net.seg_s0, net.n_roads,
+            ro(net.seg_a), ro(net.seg_b), ro(net.seg_len), ro(net.seg_road), ro(net.seg_s0),
+            net.n_roads,
         )  # fmt: skip
         return NearRoads(pt, rd, sg, along, np.column_stack([fx, fy]), dist)
 
@@ -389,12 +392,12 @@ class RoadIndex:
         nearest road and, where a fix is ``ok`` and within ``snap_m`` of a road, the
         road-constrained maximum likelihood (``multilateration.road_ml_fix``) over the
         roads within ``candidate_m``."""
-        from services.tracking.localization.kernels import network_arrays
+        from services.tracking.localization.kernels import network_arrays, read_only
 
         ax, ay, r0, w = heard
         out = _locate_on_roads(
             ax, ay, r0, w, np.ascontiguousarray(xy, dtype=float), np.ascontiguousarray(ok),
-            float(snap_m), float(candidate_m), self.grid, self.network.seg_road,
+            float(snap_m), float(candidate_m), self.grid, read_only(self.network.seg_road),
             network_arrays(self.network), np.arange(-window_m, window_m + 0.5 * step_m, step_m),
             float(step_m), int(refine), float(refine_margin), float(gamma), float(h_m) ** 2,
             int(iters),
