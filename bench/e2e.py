@@ -254,8 +254,11 @@ async def _bench(
     delays = got["delays_ms"]
     t = {
         k: sum(int(x.get(k, 0)) for x in tracking)
-        for k in ("measurements", "estimates", "no_fix", "no_road_fix", "out_of_order", "reports")
-    }
+        for k in (
+            "measurements", "estimates", "no_fix", "no_road_fix", "out_of_order", "reports",
+            "dropped_queue_full", "refits_submitted", "refits_done", "refit_workers_started",
+        )
+    }  # fmt: skip
     unaccounted = sent_rssi - got["delivered"] - t["no_fix"] - t["no_road_fix"] - t["out_of_order"]
     result = {
         "bench": "e2e",
@@ -274,6 +277,10 @@ async def _bench(
         "no_fix": t["no_fix"],
         "no_road_fix": t["no_road_fix"],
         "out_of_order": t["out_of_order"],
+        "tracking_dropped_queue_full": t["dropped_queue_full"],
+        "refits_submitted": t["refits_submitted"],
+        "refits_done": t["refits_done"],
+        "refit_workers_started": t["refit_workers_started"],
         "delivered": got["delivered"],
         "ws_dropped": got["dropped"],
         "p50_ms": round(_pct(delays, 50), 1),
@@ -287,6 +294,7 @@ async def _bench(
     table.add_row("reports published", str(sent_rssi))
     table.add_row("gateway accepted", str(gw["accepted_rssi"]))
     table.add_row("tracking measurements", str(t["measurements"]))
+    table.add_row("  dropped at tracking, its queue full", str(t["dropped_queue_full"]))
     table.add_row("tracking estimates", str(t["estimates"]))
     table.add_row(
         "  no fix / no road under it / out of order",
@@ -294,6 +302,10 @@ async def _bench(
     )
     table.add_row("positions on the WebSocket", str(got["delivered"]))
     table.add_row("lost", str(result["lost"]))
+    table.add_row(
+        "refits submitted / done / workers started",
+        f"{t['refits_submitted']} / {t['refits_done']} / {t['refit_workers_started']}",
+    )
     console.print(table)
     for name, values in stage_ms.items():
         if values:
