@@ -96,9 +96,13 @@ class RefitRun:
         }
 
 
-def run_mode(site: Site, ticks: Sequence[Sequence[RssiReport]], mode: RefitMode) -> RefitRun:
+def run_mode(
+    site: Site, ticks: Sequence[Sequence[RssiReport]], mode: RefitMode, *, paced: bool = True
+) -> RefitRun:
     """Track ``ticks`` with refits ``mode`` and time every step (the kernels loaded first,
-    as the tracking service does before serving)."""
+    as the tracking service does before serving). ``paced``: off the loop, each tick is
+    stepped no earlier than its time in the scenario, as a live shard steps them, so the
+    refit worker has the scenario's time for its refits however fast the steps are."""
     warm_up()
     refitter = make_refitter(mode)
     tracker = Tracker(wrong_channel(site), TrackerConfig(), refitter=refitter)
@@ -109,8 +113,14 @@ def run_mode(site: Site, ticks: Sequence[Sequence[RssiReport]], mode: RefitMode)
     pending: list[float] = []
     longest = 0.0
     refits = 0
+    start_ms = ticks[0][-1].ts_ms if ticks and ticks[0] else 0
+    began = time.perf_counter()
     try:
         for batch in ticks:
+            if paced and refitter is not None:
+                wait = (batch[-1].ts_ms - start_ms) / 1000.0 - (time.perf_counter() - began)
+                if wait > 0:
+                    time.sleep(wait)
             under_way = sched.pending is not None
             t0, c0 = time.perf_counter(), time.thread_time()
             tracker.step(batch, batch[-1].ts_ms)

@@ -40,23 +40,23 @@ class AlongRoadMotion(BankMotion[BatchedKF1D]):
         return slots.astype(np.int64), fx.road[rows].copy()
 
     def _switch_roads(self, tracks: Sequence[TrackRecord], fx: FixBatch, rows: IntArray) -> int:
-        """Carry each track whose fix is on another road onto it; how many were."""
-        changes = 0
-        for r, rec in zip(rows, tracks, strict=True):
-            new_road = int(fx.road[r])
-            if new_road < 0 or new_road == rec.road or not fx.ok[r]:
-                continue
-            slot = np.array([rec.slot])
-            x, P = self.bank.estimate(slot)
-            pos, tan = self.network.point_at(np.array([rec.road]), x[:, 0])
-            vel = tan[0] * x[0, 1]
-            proj = self.network.project_onto(np.array([new_road]), pos)
-            s_new = float(proj.along_m[0])
-            v_new = float(vel @ proj.tangent[0])
-            self.bank.initiate(slot, np.array([[s_new, v_new]]), P.copy())
-            rec.road = new_road
-            changes += 1
-        return changes
+        """Carry each track whose fix is on another road onto it (its position and velocity
+        projected onto the new road, its covariance kept), all of them at once; how many
+        were."""
+        new = fx.road[rows].astype(np.int64)
+        cur = np.array([t.road for t in tracks], dtype=np.int64)
+        moved = np.flatnonzero((new >= 0) & (new != cur) & fx.ok[rows])
+        if moved.size == 0:
+            return 0
+        slots = np.array([tracks[int(i)].slot for i in moved], dtype=np.int64)
+        x, P = self.bank.estimate(slots)
+        pos, tan = self.network.point_at(cur[moved], x[:, 0])
+        proj = self.network.project_onto(new[moved], pos)
+        v_new = np.einsum("ij,ij->i", tan * x[:, 1:2], proj.tangent)
+        self.bank.initiate(slots, np.column_stack([proj.along_m, v_new]), P)
+        for i in moved:
+            tracks[int(i)].road = int(new[i])
+        return int(moved.size)
 
     def correct(self, r: Round) -> Correction:
         tracks, fx, rows, dt, gate = r.tracks, r.fx, r.rows, r.dt, r.gate
