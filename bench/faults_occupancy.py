@@ -179,6 +179,24 @@ class OccupancyRig:
                 return time.monotonic()
             await asyncio.sleep(0.05)
 
+    async def settled(
+        self, bus: ZenohBus, sent: int, timeout_s: float = 10.0, quiet_s: float = 1.0
+    ) -> None:
+        """Until the gateway's journal holds ``sent`` entries, or has not grown for
+        ``quiet_s`` (what the field sent during a router restart never arrives): the last
+        reports the field sent may still be on their way when it stops."""
+        deadline = time.monotonic() + timeout_s
+        head, since = -1, time.monotonic()
+        while time.monotonic() < deadline:
+            p = await self.progress(bus)
+            if p.head >= sent:
+                return
+            if p.head != head:
+                head, since = p.head, time.monotonic()
+            elif time.monotonic() - since >= quiet_s:
+                return
+            await asyncio.sleep(0.05)
+
     async def caught_up(self, bus: ZenohBus, timeout_s: float = 60.0) -> float:
         """Until parking has applied the gateway's whole journal and written it all."""
         deadline = time.monotonic() + timeout_s
@@ -290,6 +308,7 @@ async def _scenario(
                 recovered_at = await asyncio.wait_for(recovering, 60.0)
                 field.stopped = True
                 await feeding
+                await rig.settled(bus, field.sent)
                 caught_up_at = await rig.caught_up(bus)
                 reports = await rig.accepted_reports(bus)
             result = _verify(rig, pg, reports, field.sent)
