@@ -29,7 +29,14 @@ from services.api.settings import ApiSettings
 from services.runtime.bus import BusSettings
 from services.runtime.bus.zenoh_bus import ZenohBus
 from shared.contracts import encode
-from tests.integration.test_platform import KEYS, ROOT, SITE, _free_port, platform  # noqa: F401
+from tests.integration.test_platform import (  # noqa: F401
+    KEYS,
+    ROOT,
+    SITE,
+    _both_shards_alive,
+    _free_port,
+    platform,
+)
 
 
 @pytest.fixture
@@ -93,6 +100,7 @@ def test_an_rssi_report_on_zenoh_becomes_a_position_on_a_websocket(
                 hello = orjson.loads(await phone.recv())
                 assert hello["data"] == {**hello["data"], "role": "driver", "subject": vehicle}
                 probe = KEYS.rssi_report(f"obu-{vehicle}")
+                await _both_shards_alive(bus)  # tracking serves once its kernels are loaded
                 assert await bus.wait_for_subscribers(probe, timeout_s=20)
                 t0 = time.time_ns() // 1_000_000 - 20_000
                 steps = drives.reports(SITE, t0_ms=t0 - 1_765_533_600_000)
