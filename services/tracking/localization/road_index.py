@@ -55,13 +55,7 @@ def _within(
     px: FloatArray,
     py: FloatArray,
     radius: float,
-    x0: float,
-    y0: float,
-    cell_m: float,
-    nx: int,
-    ny: int,
-    cell_start: IntArray,
-    cell_seg: IntArray,
+    grid: Grid,
     seg_a: FloatArray,
     seg_b: FloatArray,
     seg_len: FloatArray,
@@ -75,72 +69,35 @@ def _within(
     best_seg = np.full(n_roads, -1, dtype=np.intp)
     best_u = np.zeros(n_roads)
     touched = np.empty(n_roads, dtype=np.intp)
-    cap = max(16, 4 * n)
-    o_pt = np.empty(cap, dtype=np.intp)
-    o_rd = np.empty(cap, dtype=np.intp)
-    o_sg = np.empty(cap, dtype=np.intp)
-    o_u = np.empty(cap)
-    o_d2 = np.empty(cap)
-    count = 0
-    r2 = radius * radius
+    counts = np.zeros(n, dtype=np.intp)
+    rows_pt = []
+    rows_sg = []
+    rows_u = []
+    rows_d2 = []
+    rows_rd = []
     for p in range(n):
-        x = px[p]
-        y = py[p]
-        if not (math.isfinite(x) and math.isfinite(y)):
-            continue
-        i_lo = max(math.floor((x - radius - x0) / cell_m), 0)
-        i_hi = min(math.floor((x + radius - x0) / cell_m), nx - 1)
-        j_lo = max(math.floor((y - radius - y0) / cell_m), 0)
-        j_hi = min(math.floor((y + radius - y0) / cell_m), ny - 1)
-        n_touched = 0
-        for i in range(i_lo, i_hi + 1):
-            for j in range(j_lo, j_hi + 1):
-                c = i * ny + j
-                for k in range(cell_start[c], cell_start[c + 1]):
-                    s = cell_seg[k]
-                    ax = seg_a[s, 0]
-                    ay = seg_a[s, 1]
-                    abx = seg_b[s, 0] - ax
-                    aby = seg_b[s, 1] - ay
-                    u = ((x - ax) * abx + (y - ay) * aby) / (seg_len[s] * seg_len[s])
-                    u = min(max(u, 0.0), 1.0)
-                    dx = x - (ax + u * abx)
-                    dy = y - (ay + u * aby)
-                    d2 = dx * dx + dy * dy
-                    if d2 > r2:
-                        continue
-                    rd = seg_road[s]
-                    if best_seg[rd] < 0:
-                        touched[n_touched] = rd
-                        n_touched += 1
-                    if d2 < best_d2[rd] or (d2 == best_d2[rd] and s < best_seg[rd]):
-                        best_d2[rd] = d2
-                        best_seg[rd] = s
-                        best_u[rd] = u
-        if count + n_touched > cap:
-            cap = 2 * (count + n_touched)
-            o_pt = np.concatenate((o_pt[:count], np.empty(cap - count, dtype=np.intp)))
-            o_rd = np.concatenate((o_rd[:count], np.empty(cap - count, dtype=np.intp)))
-            o_sg = np.concatenate((o_sg[:count], np.empty(cap - count, dtype=np.intp)))
-            o_u = np.concatenate((o_u[:count], np.empty(cap - count)))
-            o_d2 = np.concatenate((o_d2[:count], np.empty(cap - count)))
-        roads = np.sort(touched[:n_touched])
-        for t in range(n_touched):
-            rd = roads[t]
-            o_pt[count] = p
-            o_rd[count] = rd
-            o_sg[count] = best_seg[rd]
-            o_u[count] = best_u[rd]
-            o_d2[count] = best_d2[rd]
-            count += 1
-            best_d2[rd] = np.inf
-            best_seg[rd] = -1
-    sg = o_sg[:count]
-    u = o_u[:count]
+        count = _scan(
+            px[p], py[p], radius, grid, seg_a, seg_b, seg_len, seg_road, best_d2, best_seg,
+            best_u, touched,
+        )  # fmt: skip
+        for t in range(count):
+            rd = touched[t]
+            rows_pt.append(p)
+            rows_rd.append(rd)
+            rows_sg.append(best_seg[rd])
+            rows_u.append(best_u[rd])
+            rows_d2.append(best_d2[rd])
+        counts[p] = count
+        _reset(best_d2, best_seg, touched, count)
+    pt = np.array(rows_pt, dtype=np.intp) if rows_pt else np.zeros(0, dtype=np.intp)
+    rdo = np.array(rows_rd, dtype=np.intp) if rows_rd else np.zeros(0, dtype=np.intp)
+    sg = np.array(rows_sg, dtype=np.intp) if rows_sg else np.zeros(0, dtype=np.intp)
+    u = np.array(rows_u) if rows_u else np.zeros(0)
+    d2 = np.array(rows_d2) if rows_d2 else np.zeros(0)
     along = seg_s0[sg] + u * seg_len[sg]
     fx = seg_a[sg, 0] + u * (seg_b[sg, 0] - seg_a[sg, 0])
     fy = seg_a[sg, 1] + u * (seg_b[sg, 1] - seg_a[sg, 1])
-    return o_pt[:count], o_rd[:count], sg, along, fx, fy, np.sqrt(o_d2[:count])
+    return pt, rdo, sg, along, fx, fy, np.sqrt(d2)
 
 
 @jit
@@ -359,9 +316,8 @@ class RoadIndex:
         net = self.network
         pt, rd, sg, along, fx, fy, dist = _within(
             np.ascontiguousarray(q[:, 0]), np.ascontiguousarray(q[:, 1]), float(radius_m),
-            self.x0, self.y0, self.cell_m, self.nx, self.ny, self.cell_start, self.cell_seg,
-            ro(net.seg_a), ro(net.seg_b), ro(net.seg_len), ro(net.seg_road), ro(net.seg_s0),
-            net.n_roads,
+            self.grid, ro(net.seg_a), ro(net.seg_b), ro(net.seg_len), ro(net.seg_road),
+            ro(net.seg_s0), net.n_roads,
         )  # fmt: skip
         return NearRoads(pt, rd, sg, along, np.column_stack([fx, fy]), dist)
 
